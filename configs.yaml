@@ -1,22 +1,45 @@
 # Named config blocks, merged in order: defaults -> presets[<preset>] -> tasks[<task>] -> methods[<method>],
 # then --set key=value. Every key must exist in rpwd.Config (unknown keys fail with a message).
+# The method table itself (what each method flag means) is rpwd.METHODS; a methods block here only
+# tunes that method's knobs.
 defaults:
   seed: 0
   device: cpu
+  out: runs
   env:
     bev_size: 64
     max_steps: 1000
 
 presets:
-  smoke: {}
-  cpu: {}
+  # the whole pipeline in seconds: tiny nets, a few hundred env steps
+  smoke:
+    env: {max_steps: 150}
+    model: {cnn_depth: 4, vec_units: 8, deter: 32, stoch: 4, classes: 4, hidden: 32, units: 32, layers: 1}
+    train: {env_steps: 300, prefill: 150, batch_size: 4, seq_len: 8, train_ratio: 32, replay_capacity: 2000,
+            horizon: 5, eval_every: 300, eval_episodes: 1, log_every: 100, ckpt_every: 10}
+  # sized to learn on a 2-core CPU in minutes
+  cpu:
+    model: {cnn_depth: 16, deter: 256, stoch: 16, classes: 16, hidden: 256, units: 256, layers: 2}
+    # (lrs above the paper's 1e-4 / 3e-5: with those the actor was still near-uniform after 650 updates)
+    train: {env_steps: 10000, prefill: 1000, batch_size: 16, seq_len: 32, train_ratio: 96, replay_capacity: 100000,
+            wm_lr: 3.0e-4, ac_lr: 1.0e-4, eval_every: 1000, eval_episodes: 3, log_every: 500}
+  # the paper's Tables wm-arch and ac-train, for a GPU
   paper:
-    env:
-      bev_size: 128
+    env: {bev_size: 128}
+    model: {cnn_depth: 96, vec_units: 16, deter: 4096, stoch: 32, classes: 32, hidden: 1024, units: 1024, layers: 5}
+    train: {env_steps: 200000, prefill: 5000, batch_size: 16, seq_len: 64, train_ratio: 512, replay_capacity: 100000,
+            prioritized: true, alpha: 0.7, beta: 0.7, horizon: 15, wm_lr: 1.0e-4, ac_lr: 3.0e-5, eval_every: 10000}
 
 tasks:
   lane: {}
   overtake: {}
 
 methods:
-  dense: {}
+  dense:
+    train: {reward_scale: 100.0}   # paper: teacher trains on the dense reward x100
+  sparse: {}
+  sparse_her: {}
+  sparse_d: {}
+  sparse_d_her: {}
+  sparse_init: {}
+  sparse_pd: {}

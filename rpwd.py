@@ -35,6 +35,7 @@ import dataclasses
 import json
 import math
 import os
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -96,7 +97,7 @@ class EnvConfig:
     success_reward: float = 1.0
     collision_penalty: float = 0.0
     # Lane dense reward (authors' constants; the paper gives the terms and +200)
-    lane_centre: float = 40.0  # -c * min(|d|, 2)^2
+    lane_centre: float = 10.0  # -c * min(|d|, 2)^2 (authors: 40, with which the cpu-budget teacher stood still)
     lane_heading: float = 100.0  # -c * min(|psi| / pi, 0.5)^2
     lane_speed: float = 1.0  # c * (1 - |v_par - v*| / v*) - c * |v_perp|
     lane_invasion: float = 20.0  # per event
@@ -125,6 +126,85 @@ class EnvConfig:
 
 
 @dataclass
+class ModelConfig:
+    cnn_depth: int = 16  # channels of the first conv; doubled at each stride-2 layer down to 4x4
+    vec_units: int = 16  # MLP for the vector inputs (flags, goal), after symlog
+    deter: int = 256  # GRU state h_t
+    stoch: int = 16  # S categorical variables ...
+    classes: int = 16  # ... of K classes each
+    hidden: int = 256  # RSSM input/prior/posterior MLP width
+    units: int = 256  # reward, continuation, actor and critic MLP width
+    layers: int = 2  # ... and depth
+    unimix: float = 0.01  # mix 1% uniform into every categorical (latents and actor)
+    bins: int = 255  # symlog two-hot bins for reward and critic
+
+
+@dataclass
+class TrainConfig:
+    env_steps: int = 30_000  # total environment steps of the run
+    prefill: int = 2_000  # random-action steps before the first update
+    batch_size: int = 16
+    seq_len: int = 32
+    train_ratio: float = 64.0  # replayed steps per env step (paper's meaning): updates = ratio / (B * T)
+    replay_capacity: int = 100_000
+    prioritized: bool = False
+    alpha: float = 0.7  # priority exponent
+    beta: float = 0.7  # importance-weight exponent
+    horizon: int = 15  # imagination steps
+    gamma: float = 0.997  # 1 - 1/333
+    lam: float = 0.95
+    free_nats: float = 1.0
+    image_scale: float = 1.0
+    vec_scale: float = 1.0
+    reward_loss_scale: float = 1.0
+    cont_scale: float = 1.0
+    dyn_scale: float = 0.5
+    rep_scale: float = 0.1
+    reward_scale: float = 1.0  # multiplies the env reward before the reward head (paper teacher: 100)
+    wm_lr: float = 1e-4
+    wm_eps: float = 1e-8
+    wm_clip: float = 1000.0
+    ac_lr: float = 3e-5
+    ac_eps: float = 1e-5
+    ac_clip: float = 100.0
+    entropy: float = 3e-4
+    slow_rate: float = 0.02  # slow critic EMA rate
+    slowreg: float = 1.0  # critic regulariser toward the slow critic
+    retnorm_decay: float = 0.99
+    eval_every: int = 5_000  # env steps between short evaluations
+    eval_episodes: int = 3
+    log_every: int = 1_000  # env steps between metrics rows
+    ckpt_every: int = 250  # updates between checkpoints (and one at the end)
+    threads: int = 2
+    bf16: bool = True  # bf16 autocast of the network forwards, as DreamerV3 computes (AMX here: ~3x on convs)
+
+
+@dataclass
+class MethodConfig:
+    """One row of the method table (see METHODS): what the student sees and what pulls on it."""
+    reward: str = "dense"  # env reward the agent trains on
+    her: bool = False  # relabelled copies in replay
+    distill: bool = False  # world-model latent alignment toward the frozen teacher
+    init_from_teacher: bool = False  # ablation: start the world model from the teacher's weights
+    policy_distill: bool = False  # ablation: KL(teacher actor || student actor) on replay states
+
+
+@dataclass
+class DistillConfig:
+    post_deter: float = 1.0  # MSE(student h_t, teacher h_t), posterior path
+    post_stoch: float = 1.0  # KL(teacher posterior || student posterior)
+    prior_deter: float = 1.0  # MSE of the one-step open-loop deter (the prior path, see RSSM.observe)
+    prior_stoch: float = 1.0  # KL(teacher prior || student prior)
+    policy: float = 1.0  # sparse_pd only: weight of KL(teacher actor || student actor)
+
+
+@dataclass
+class HerConfig:
+    k: int = 4  # relabelled copies per sampled sequence
+    horizon: int = 5  # future window; 0 means any later step of the episode (authors' code)
+
+
+@dataclass
 class Config:
     task: str = "lane"
     method: str = "dense"
@@ -132,7 +212,25 @@ class Config:
     seed: int = 0
     device: str = "cpu"
     out: str = "runs"
+    teacher: str = ""  # teacher checkpoint; default runs/<task>/dense/seed<seed>/checkpoint.pt
     env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    method_cfg: MethodConfig = field(default_factory=MethodConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
+    her: HerConfig = field(default_factory=HerConfig)
+
+
+# The method table: every flag and what it means. configs.yaml's `methods` blocks carry the same rows.
+METHODS = {
+    "dense": MethodConfig(reward="dense"),
+    "sparse": MethodConfig(reward="sparse"),
+    "sparse_her": MethodConfig(reward="sparse", her=True),
+    "sparse_d": MethodConfig(reward="sparse", distill=True),
+    "sparse_d_her": MethodConfig(reward="sparse", her=True, distill=True),
+    "sparse_init": MethodConfig(reward="sparse", init_from_teacher=True),
+    "sparse_pd": MethodConfig(reward="sparse", policy_distill=True),
+}
 
 
 def _field_types(cls) -> dict[str, Any]:
@@ -191,7 +289,13 @@ def parse_sets(pairs: list[str] | None) -> dict:
         *parents, leaf = key.strip().split(".")
         for p in parents:
             node = node.setdefault(p, {})
-        node[leaf] = yaml.safe_load(raw)
+        value = yaml.safe_load(raw)
+        if isinstance(value, str):  # YAML 1.1 reads 3e-4 as a string; numbers should be numbers
+            try:
+                value = float(value)
+            except ValueError:
+                pass
+        node[leaf] = value
     return out
 
 
@@ -204,10 +308,15 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     check_choice("method", method, blocks.get("methods", {}))
     data = merge(blocks.get("defaults", {}), blocks["presets"][preset] or {})
     data = merge(data, (blocks.get("tasks") or {}).get(task) or {})
+    data = merge(data, {"method_cfg": dataclasses.asdict(METHODS[method])} if method in METHODS else {})
     data = merge(data, blocks["methods"][method] or {})
     data = merge(data, {"preset": preset, "task": task, "method": method})
     data = merge(data, parse_sets(overrides) if isinstance(overrides, list) else (overrides or {}))
-    return build_dataclass(Config, data)
+    cfg = build_dataclass(Config, data)
+    check_choice("method", cfg.method, METHODS)
+    check_choice("device", cfg.device.split(":")[0], ("cpu", "cuda"))
+    check_choice("method_cfg.reward", cfg.method_cfg.reward, REWARDS)
+    return cfg
 
 
 # =====================================================================================================
@@ -827,17 +936,1096 @@ def scripted_action(task: str, info: dict) -> int:
 def run_episode(env: DrivingEnv, policy, route: int | None = None, seed: int | None = None, frames: bool = False) -> dict:
     """Roll one episode; policy(obs, info) -> action. Returns the info trace and (optionally) frames."""
     obs, info = env.reset(seed=seed, options=None if route is None else {"route": route})
-    infos, shots, total = [info], [obs["bev"]] if frames else [], 0.0
+    infos, seen, actions, total = [info], [obs] if frames else [], [], 0.0
     done = False
     while not done:
-        obs, r, term, trunc, info = env.step(policy(obs, info))
+        a = policy(obs, info)
+        obs, r, term, trunc, info = env.step(a)
         total += r
         infos.append(info)
+        actions.append(a)
         if frames:
-            shots.append(obs["bev"])
+            seen.append(obs)
         done = term or trunc
-    return {"infos": infos, "frames": shots, "return": total, "success": bool(infos[-1]["success"]),
-            "termination": infos[-1]["termination"]}
+    return {"infos": infos, "obs": seen, "frames": [o["bev"] for o in seen], "actions": actions, "return": total,
+            "success": bool(infos[-1]["success"]), "termination": infos[-1]["termination"]}
+
+
+# =====================================================================================================
+# Replay: a ring of steps; sequences of seq_len consecutive steps that may cross episode boundaries
+# (the RSSM resets its state where is_first is set, as DreamerV3 does). Uniform or prioritised.
+# Step t stores obs_t with the action that led to it, the reward received on arriving, is_first and
+# is_terminal of obs_t, and the privileged goals HER needs.
+# =====================================================================================================
+
+
+class Replay:
+    def __init__(self, capacity: int, bev_shape: tuple, seed: int, prioritized: bool = False,
+                 alpha: float = 0.7, beta: float = 0.7):
+        self.capacity, self.prioritized, self.alpha, self.beta = capacity, prioritized, alpha, beta
+        self.data = {
+            "bev": np.zeros((capacity, *bev_shape), np.uint8),  # images as uint8: 12 KB a step at 64x64
+            "flags": np.zeros((capacity, 2), np.float32), "goal": np.zeros((capacity, 2), np.float32),
+            "action": np.zeros(capacity, np.int64), "reward": np.zeros(capacity, np.float32),
+            "is_first": np.zeros(capacity, bool), "is_terminal": np.zeros(capacity, bool),
+            "achieved_goal": np.zeros((capacity, 2), np.float32), "desired_goal": np.zeros((capacity, 2), np.float32),
+            "heading": np.zeros(capacity, np.float32),
+        }
+        self.priority = np.zeros(capacity, np.float64)  # per sequence start
+        self.size, self.pos = 0, 0
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, step: dict) -> None:
+        for k, v in step.items():
+            self.data[k][self.pos] = v
+        self.priority[self.pos] = self.priority[:self.size].max() if self.size else 1.0
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def _valid_starts(self, T: int) -> np.ndarray:
+        """Starts whose T steps are all written and do not run across the write head."""
+        if self.size < self.capacity:
+            return np.arange(max(0, self.size - T + 1))
+        offs = (np.arange(self.capacity - T + 1) + self.pos) % self.capacity
+        return offs
+
+    def sample(self, batch: int, T: int) -> tuple[dict, np.ndarray, np.ndarray]:
+        starts = self._valid_starts(T)
+        if len(starts) == 0:
+            raise RpwdError(f"replay holds {self.size} steps, fewer than one sequence of {T}")
+        if self.prioritized:
+            p = self.priority[starts] ** self.alpha
+            p /= p.sum()
+            pick = self.rng.choice(len(starts), batch, p=p)
+            weights = (len(starts) * p[pick]) ** -self.beta
+            weights /= weights.max()
+        else:
+            pick = self.rng.integers(len(starts), size=batch)
+            weights = np.ones(batch)
+        idx = (starts[pick][:, None] + np.arange(T)) % self.capacity  # (B, T)
+        seq = {k: v[idx] for k, v in self.data.items()}
+        seq["is_first"][:, 0] = True  # a sequence starts from the learned initial state
+        seq["mask"] = np.ones((batch, T), np.float32)
+        return seq, starts[pick], weights.astype(np.float32)
+
+    def update_priorities(self, starts: np.ndarray, losses: np.ndarray) -> None:
+        if self.prioritized:
+            self.priority[starts] = np.maximum(losses, 1e-6)
+
+    def state_dict(self) -> dict:
+        n = self.size
+        order = (np.arange(n) + (self.pos if n == self.capacity else 0)) % self.capacity  # oldest first
+        import torch
+        return {"size": n, "priority": torch.from_numpy(self.priority[order].copy()),
+                **{f"data.{k}": torch.from_numpy(v[order].copy()) for k, v in self.data.items()},
+                "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, sd: dict) -> None:
+        n = int(sd["size"])
+        if n > self.capacity:
+            raise RpwdError(f"checkpoint replay holds {n} steps, more than replay_capacity {self.capacity}")
+        for k in self.data:
+            self.data[k][:n] = sd[f"data.{k}"].numpy()
+        self.priority[:n] = sd["priority"].numpy()
+        self.size, self.pos = n, n % self.capacity
+        self.rng.bit_generator.state = sd["rng"]
+
+
+def her_batch(seq: dict, k: int, horizon: int | None, rng, env_cfg: EnvConfig, reward_scale: float) -> dict:
+    """(B, T) batch -> (B * (k + 1), T): every sequence followed by its k relabelled copies."""
+    rows = []
+    for b in range(len(seq["reward"])):
+        one = {key: v[b] for key, v in seq.items()}
+        one["is_terminal"] = one["is_terminal"].astype(np.float32)
+        rows += her_relabel(one, k=k, horizon=horizon, rng=rng, success_radius=env_cfg.success_radius,
+                            success_reward=env_cfg.success_reward * reward_scale,
+                            collision_penalty=env_cfg.collision_penalty * reward_scale)
+    return {key: np.stack([np.asarray(r[key]) for r in rows]) for key in seq}
+
+
+# =====================================================================================================
+# Networks: CNN encoder/decoder, RSSM (GRU deter + categorical stoch), reward/continuation heads,
+# actor and critic. SiLU + LayerNorm everywhere; symlog on vector inputs; symlog two-hot outputs.
+# =====================================================================================================
+
+import torch  # noqa: E402  (kept here so the env half above stays torch-free to copy)
+import torch.nn as nn  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+
+def symlog(x):
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x):
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+class TwoHot:
+    """Symlog two-hot over `bins` equally spaced bins in [-20, 20] of symlog space (DreamerV3)."""
+
+    def __init__(self, bins: int = 255, device="cpu"):
+        self.bins = torch.linspace(-20.0, 20.0, bins, device=device)
+
+    def encode(self, y: torch.Tensor) -> torch.Tensor:
+        x = symlog(y).clamp(self.bins[0], self.bins[-1])
+        hi = torch.bucketize(x, self.bins).clamp(1, len(self.bins) - 1)  # bins[hi-1] <= x <= bins[hi]
+        lo = hi - 1
+        w_hi = (x - self.bins[lo]) / (self.bins[hi] - self.bins[lo])
+        out = torch.zeros(*x.shape, len(self.bins), device=x.device)
+        out.scatter_(-1, lo.unsqueeze(-1), (1 - w_hi).unsqueeze(-1))
+        out.scatter_add_(-1, hi.unsqueeze(-1), w_hi.unsqueeze(-1))
+        return out
+
+    def decode(self, logits: torch.Tensor) -> torch.Tensor:
+        return symexp((logits.softmax(-1) * self.bins).sum(-1))
+
+    def loss(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy of the two-hot target under the predicted bins, per element."""
+        return -(self.encode(target) * logits.log_softmax(-1)).sum(-1)
+
+
+def sample_index(probs: torch.Tensor) -> torch.Tensor:
+    """Categorical sample over the last axis by inverse CDF: one uniform per distribution, which is
+    several times cheaper on the CPU than torch.multinomial's exponential draws per class."""
+    u = torch.rand(*probs.shape[:-1], 1, device=probs.device)
+    return (probs.cumsum(-1) < u * probs.sum(-1, keepdim=True)).sum(-1).clamp(max=probs.shape[-1] - 1)
+
+
+def mlp(inp: int, units: int, layers: int, out: int | None = None, zero_out: bool = False) -> nn.Sequential:
+    mods, d = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, units, bias=False), nn.LayerNorm(units), nn.SiLU()]
+        d = units
+    if out is not None:
+        head = nn.Linear(d, out)
+        if zero_out:  # DreamerV3: zero-init reward and critic outputs so early predictions are 0
+            nn.init.zeros_(head.weight)
+            nn.init.zeros_(head.bias)
+        mods.append(head)
+    return nn.Sequential(*mods)
+
+
+def _conv_stack(size: int, depth: int) -> list[int]:
+    """Channel widths of the stride-2 stack from `size` down to 4x4: depth, 2 depth, ... (at most 8x)."""
+    chans, res, d = [], size, depth
+    while res > 4:
+        chans.append(d)
+        d, res = min(2 * d, 8 * depth), res // 2
+    return chans
+
+
+class Encoder(nn.Module):
+    def __init__(self, size: int, depth: int, vec_dim: int, vec_units: int):
+        super().__init__()
+        mods, c = [], 3
+        for d in _conv_stack(size, depth):
+            mods += [nn.Conv2d(c, d, 4, 2, 1, bias=False), nn.GroupNorm(1, d), nn.SiLU()]
+            c = d
+        self.cnn = nn.Sequential(*mods, nn.Flatten())
+        self.vec = mlp(vec_dim, vec_units, 2)
+        self.out_dim = c * 16 + vec_units
+
+    def forward(self, img: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
+        """img: (N, 3, H, W) float in [-0.5, 0.5] (see image_input); vec: (N, 4) raw flags and goal."""
+        return torch.cat([self.cnn(img), self.vec(symlog(vec))], -1)
+
+
+def image_input(bev: torch.Tensor) -> torch.Tensor:
+    """uint8 (N, 3, H, W) -> float in [-0.5, 0.5], channels-last (the encoder input and decoder target)."""
+    return bev.contiguous(memory_format=torch.channels_last).float().div_(255.0).sub_(0.5)
+
+
+class Decoder(nn.Module):
+    """feat -> image (N, 3, H, W) in [-0.5, 0.5] and symlog vector inputs."""
+
+    def __init__(self, feat: int, size: int, depth: int, vec_dim: int, units: int):
+        super().__init__()
+        chans = _conv_stack(size, depth)[::-1]
+        self.c0 = chans[0]
+        self.fc = nn.Linear(feat, self.c0 * 16)
+        mods = []
+        for c_in, c_out in zip(chans, chans[1:] + [3]):
+            mods.append(nn.ConvTranspose2d(c_in, c_out, 4, 2, 1, bias=c_out == 3))
+            if c_out != 3:
+                mods += [nn.GroupNorm(1, c_out), nn.SiLU()]
+        self.deconv = nn.Sequential(*mods)
+        self.vec = mlp(feat, units, 1, vec_dim)
+
+    def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.fc(feat).view(-1, self.c0, 4, 4)
+        return self.deconv(x), self.vec(feat)
+
+
+class RSSM(nn.Module):
+    """h_t = f(h_{t-1}, z_{t-1}, a_{t-1}) (GRU);  prior p(z_t | h_t);  posterior q(z_t | h_t, e_t)."""
+
+    def __init__(self, deter: int, stoch: int, classes: int, hidden: int, actions: int, embed: int, unimix: float):
+        super().__init__()
+        self.deter, self.stoch, self.classes, self.actions, self.unimix = deter, stoch, classes, actions, unimix
+        self.init_deter = nn.Parameter(torch.zeros(deter))  # learned initial state
+        self.img_in = nn.Sequential(nn.Linear(stoch * classes + actions, hidden, bias=False), nn.LayerNorm(hidden), nn.SiLU())
+        self.gru = nn.GRUCell(hidden, deter)
+        self.prior_net = mlp(deter, hidden, 1, stoch * classes)
+        self.post_net = mlp(deter + embed, hidden, 1, stoch * classes)
+
+    def logits(self, raw: torch.Tensor) -> torch.Tensor:
+        """Raw (N, S*K) -> log-probs (N, S, K) with `unimix` of uniform mixed in."""
+        probs = raw.view(*raw.shape[:-1], self.stoch, self.classes).softmax(-1)
+        return torch.log((1 - self.unimix) * probs + self.unimix / self.classes)
+
+    def sample(self, logits: torch.Tensor) -> torch.Tensor:
+        """One-hot sample with straight-through gradients: (N, S, K)."""
+        probs = logits.exp()
+        onehot = F.one_hot(sample_index(probs), self.classes).to(probs.dtype)
+        return onehot + probs - probs.detach()
+
+    def initial(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        deter = torch.tanh(self.init_deter).expand(n, -1)
+        stoch = self.logits(self.prior_net(deter)).exp()  # the prior's probabilities at the initial state
+        return deter, stoch
+
+    def img_step(self, deter, stoch, action) -> tuple[torch.Tensor, torch.Tensor]:
+        """(h_{t-1}, z_{t-1}, a_{t-1}) -> (h_t, prior log-probs of z_t)."""
+        x = self.img_in(torch.cat([stoch.flatten(-2), action], -1))
+        deter = self.gru(x, deter)
+        return deter, self.logits(self.prior_net(deter))
+
+    def observe(self, embed, action, is_first, prior_deter: bool = False) -> dict:
+        """Filter a (B, T) batch. action[:, t] is a_{t-1} (one-hot), zero where is_first.
+        Returns per step: deter (B, T, D), stoch (B, T, S, K), post and prior log-probs (B, T, S, K),
+        and with prior_deter=True the one-step open-loop deter f(h_{t-1}, mode(prior_{t-1}), a_{t-1}),
+        the prior path's deterministic state, which the distillation loss aligns."""
+        B, T = embed.shape[:2]
+        init_d, init_s = self.initial(B)
+        deter, stoch = init_d, init_s
+        prior_stoch = init_s
+        out = {k: [] for k in ("deter", "stoch", "post", "prior", "prior_deter")}
+        for t in range(T):
+            first = is_first[:, t].float().unsqueeze(-1)
+            keep = 1 - first
+            deter = keep * deter + first * init_d
+            stoch = keep.unsqueeze(-1) * stoch + first.unsqueeze(-1) * init_s
+            a = action[:, t] * keep
+            if prior_deter:
+                prior_stoch = keep.unsqueeze(-1) * prior_stoch + first.unsqueeze(-1) * init_s
+                d_open = self.gru(self.img_in(torch.cat([prior_stoch.flatten(-2), a], -1)), deter)
+                out["prior_deter"].append(torch.where(first.bool(), init_d, d_open))
+            deter, prior = self.img_step(deter, stoch, a)
+            post = self.logits(self.post_net(torch.cat([deter, embed[:, t]], -1)))
+            stoch = self.sample(post)
+            if prior_deter:
+                prior_stoch = F.one_hot(prior.argmax(-1), self.classes).float()
+            for k, v in (("deter", deter), ("stoch", stoch), ("post", post), ("prior", prior)):
+                out[k].append(v)
+        res = {k: torch.stack(v, 1) for k, v in out.items() if v}
+        if not prior_deter:
+            res["prior_deter"] = res["deter"]
+        return res
+
+
+def feat_of(deter: torch.Tensor, stoch: torch.Tensor) -> torch.Tensor:
+    return torch.cat([deter, stoch.flatten(-2)], -1)
+
+
+class WorldModel(nn.Module):
+    def __init__(self, cfg: Config, actions: int = 10, vec_dim: int = 4):
+        super().__init__()
+        m, size = cfg.model, cfg.env.bev_size
+        self.encoder = Encoder(size, m.cnn_depth, vec_dim, m.vec_units)
+        self.rssm = RSSM(m.deter, m.stoch, m.classes, m.hidden, actions, self.encoder.out_dim, m.unimix)
+        feat = m.deter + m.stoch * m.classes
+        self.decoder = Decoder(feat, size, m.cnn_depth, vec_dim, m.units)
+        self.reward = mlp(feat, m.units, m.layers, m.bins, zero_out=True)
+        self.cont = mlp(feat, m.units, m.layers, 1)
+        self.feat_dim, self.actions = feat, actions
+
+
+class Actor(nn.Module):
+    def __init__(self, feat: int, units: int, layers: int, actions: int, unimix: float):
+        super().__init__()
+        self.net, self.unimix, self.actions = mlp(feat, units, layers, actions), unimix, actions
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        """Log-probs over the 10 actions with `unimix` uniform mixed in."""
+        probs = self.net(feat).softmax(-1)
+        return torch.log((1 - self.unimix) * probs + self.unimix / self.actions)
+
+
+def latent_shapes(cfg: Config) -> dict:
+    return {"deter": cfg.model.deter, "stoch": cfg.model.stoch, "classes": cfg.model.classes,
+            "bev_size": cfg.env.bev_size}
+
+
+# =====================================================================================================
+# Losses: pure functions of tensors, so each can be tested alone.
+# =====================================================================================================
+
+
+def categorical_kl(p_logits: torch.Tensor, q_logits: torch.Tensor) -> torch.Tensor:
+    """KL(p || q) of S independent categoricals given log-probs (..., S, K) -> (...,) summed over S."""
+    return (p_logits.exp() * (p_logits - q_logits)).sum(-1).sum(-1)
+
+
+def kl_losses(post: torch.Tensor, prior: torch.Tensor, free_nats: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """DreamerV3 KL balancing with free bits: dyn trains the prior, rep the posterior, each >= free."""
+    dyn = categorical_kl(post.detach(), prior).clamp(min=free_nats)
+    rep = categorical_kl(post, prior.detach()).clamp(min=free_nats)
+    return dyn, rep
+
+
+def lambda_return(reward: torch.Tensor, disc: torch.Tensor, value: torch.Tensor, lam: float) -> torch.Tensor:
+    """R_t = r_{t+1} + d_{t+1} ((1 - lam) v_{t+1} + lam R_{t+1}),  R_H = v_H.
+    reward, disc: (H, N) for steps 1..H; value: (H + 1, N) for steps 0..H -> returns (H, N) for 0..H-1."""
+    H = reward.shape[0]
+    ret, out = value[-1], []
+    for t in reversed(range(H)):
+        ret = reward[t] + disc[t] * ((1 - lam) * value[t + 1] + lam * ret)
+        out.append(ret)
+    return torch.stack(out[::-1])
+
+
+def distill_losses(student: dict, teacher: dict, mask: torch.Tensor) -> dict:
+    """Latent alignment of the student to a frozen teacher on the same batch, each term a masked mean:
+    post_deter = MSE(h^S, h^T); post_stoch = KL(q^T || q^S); prior_deter = MSE of the open-loop deter;
+    prior_stoch = KL(p^T || p^S). The teacher side is detached, so gradients reach only the student."""
+    t = {k: v.detach() for k, v in teacher.items()}
+    per_step = {
+        "post_deter": ((student["deter"] - t["deter"]) ** 2).sum(-1),
+        "post_stoch": categorical_kl(t["post"], student["post"]),
+        "prior_deter": ((student["prior_deter"] - t["prior_deter"]) ** 2).sum(-1),
+        "prior_stoch": categorical_kl(t["prior"], student["prior"]),
+    }
+    denom = mask.sum().clamp(min=1)
+    return {k: (v * mask).sum() / denom for k, v in per_step.items()}
+
+
+def check_finite(losses: dict, where: str) -> None:
+    for k, v in losses.items():
+        if not torch.isfinite(v).all():
+            raise RpwdError(f"non-finite loss {k} = {v.item()} at {where}; stopped, last good checkpoint kept")
+
+
+# =====================================================================================================
+# Agent: world-model update, imagination from every posterior state, actor-critic update; and the
+# student's teacher-facing extras (distillation, init, policy distillation) switched by the method row.
+# =====================================================================================================
+
+
+def one_hot_actions(action: torch.Tensor, is_first: torch.Tensor, n: int = 10) -> torch.Tensor:
+    return F.one_hot(action, n).float() * (~is_first).float().unsqueeze(-1)
+
+
+class Agent(nn.Module):
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        m, tr = cfg.model, cfg.train
+        self.wm = WorldModel(cfg)
+        self.actor = Actor(self.wm.feat_dim, m.units, m.layers, 10, m.unimix)
+        self.critic = mlp(self.wm.feat_dim, m.units, m.layers, m.bins, zero_out=True)
+        self.slow_critic = mlp(self.wm.feat_dim, m.units, m.layers, m.bins, zero_out=True)
+        self.slow_critic.load_state_dict(self.critic.state_dict())
+        for p in self.slow_critic.parameters():
+            p.requires_grad_(False)
+        self.twohot = TwoHot(m.bins)
+        self.opt_wm = torch.optim.Adam(self.wm.parameters(), lr=tr.wm_lr, eps=tr.wm_eps)
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=tr.ac_lr, eps=tr.ac_eps)
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=tr.ac_lr, eps=tr.ac_eps)
+        self.register_buffer("retnorm", torch.zeros(2))  # EMA of the 5th and 95th return percentiles
+        self.teacher: Agent | None = None
+        for conv in (self.wm.encoder, self.wm.decoder):  # oneDNN's fast conv layout
+            conv.to(memory_format=torch.channels_last)
+
+    def _autocast(self):
+        dev = next(self.parameters()).device.type
+        return torch.autocast(dev, dtype=torch.bfloat16, enabled=self.cfg.train.bf16)
+
+    def encode(self, img: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
+        """image_input (N, 3, H, W) and (N, 4) -> embedding (N, E), float32."""
+        with self._autocast():
+            return self.wm.encoder(img, vec).float()
+
+    def decode(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with self._autocast():
+            img, vec = self.wm.decoder(feat)
+        return img.float(), vec.float()
+
+    # ---- acting -------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def policy_step(self, obs: dict, state, greedy: bool = False):
+        """One env step of filtering + acting. state = (deter, stoch, prev one-hot action) or None."""
+        bev = torch.as_tensor(obs["bev"]).unsqueeze(0)
+        vec = torch.as_tensor(np.concatenate([obs["flags"], obs["goal"]])).unsqueeze(0)
+        embed = self.encode(image_input(bev), vec)
+        if state is None:
+            deter, stoch = self.wm.rssm.initial(1)
+            prev = torch.zeros(1, 10)
+        else:
+            deter, stoch, prev = state
+        deter, _ = self.wm.rssm.img_step(deter, stoch, prev)
+        post = self.wm.rssm.logits(self.wm.rssm.post_net(torch.cat([deter, embed], -1)))
+        stoch = self.wm.rssm.sample(post)
+        logits = self.actor(feat_of(deter, stoch))
+        a = int(logits.argmax(-1)) if greedy else int(sample_index(logits.exp()))
+        return a, (deter, stoch, F.one_hot(torch.tensor([a]), 10).float())
+
+    # ---- learning -----------------------------------------------------------------------------------
+    def to_tensors(self, seq: dict) -> dict:
+        dev = next(self.parameters()).device
+        return {k: torch.as_tensor(np.asarray(v)).to(dev) for k, v in seq.items()}
+
+    def observe(self, b: dict, prior_deter: bool = False, img: torch.Tensor | None = None) -> dict:
+        """Posterior/prior latents of a (B, T) batch; img is image_input of b["bev"] if already made."""
+        B, T = b["reward"].shape
+        img = image_input(b["bev"].flatten(0, 1)) if img is None else img
+        embed = self.encode(img, torch.cat([b["flags"], b["goal"]], -1).flatten(0, 1))
+        act = one_hot_actions(b["action"], b["is_first"])
+        return self.wm.rssm.observe(embed.view(B, T, -1), act, b["is_first"], prior_deter=prior_deter)
+
+    def world_model_loss(self, b: dict, weights: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, dict, torch.Tensor]:
+        """Returns (total, logged terms, latents, per-sequence loss for priorities)."""
+        tr = self.cfg.train
+        need_prior_deter = self.teacher is not None and self.cfg.method_cfg.distill
+        target = image_input(b["bev"].flatten(0, 1))  # (B*T, 3, H, W)
+        lat = self.observe(b, prior_deter=need_prior_deter, img=target)
+        feat = feat_of(lat["deter"], lat["stoch"])  # (B, T, F)
+        B, T = feat.shape[:2]
+        img, vec = self.decode(feat.flatten(0, 1))
+        vec_t = symlog(torch.cat([b["flags"], b["goal"]], -1)).flatten(0, 1)
+        per = {
+            "image": (img - target).square().sum((1, 2, 3)).view(B, T) * tr.image_scale,
+            "vector": ((vec - vec_t) ** 2).sum(-1).view(B, T) * tr.vec_scale,
+            "reward": self.twohot.loss(self.wm.reward(feat), b["reward"] * tr.reward_scale) * tr.reward_loss_scale,
+            "cont": F.binary_cross_entropy_with_logits(self.wm.cont(feat).squeeze(-1), 1 - b["is_terminal"].float(),
+                                                       reduction="none") * tr.cont_scale,
+        }
+        dyn, rep = kl_losses(lat["post"], lat["prior"], tr.free_nats)
+        per["dyn"], per["rep"] = dyn * tr.dyn_scale, rep * tr.rep_scale
+        mask = b["mask"]
+        w = mask if weights is None else mask * weights.unsqueeze(-1)
+        denom = mask.sum().clamp(min=1)
+        terms = {k: (v * w).sum() / denom for k, v in per.items()}
+        seq_loss = (sum(per.values()) * mask).sum(1) / mask.sum(1).clamp(min=1)
+        return sum(terms.values()), terms, lat, seq_loss.detach()
+
+    def student_loss(self, b: dict, weights: torch.Tensor | None = None):
+        """World-model loss plus, for distillation methods, the weighted latent alignment to the frozen
+        teacher on the same batch. Returns (total, logs, latents, per-sequence loss, teacher latents)."""
+        mc, d = self.cfg.method_cfg, self.cfg.distill
+        total, terms, lat, seq_loss = self.world_model_loss(b, weights)
+        logs = {f"wm/{k}": v.detach() for k, v in terms.items()}
+        t_lat = None
+        if self.teacher is not None and (mc.distill or mc.policy_distill):
+            with torch.no_grad():
+                t_lat = self.teacher.observe(b, prior_deter=mc.distill)
+        if t_lat is not None and mc.distill:
+            dl = distill_losses(lat, t_lat, b["mask"])
+            weight = {"post_deter": d.post_deter, "post_stoch": d.post_stoch,
+                      "prior_deter": d.prior_deter, "prior_stoch": d.prior_stoch}
+            total = total + sum(weight[k] * v for k, v in dl.items())
+            logs.update({f"distill/{k}": v.detach() for k, v in dl.items()})
+        return total, logs, lat, seq_loss, t_lat
+
+    def imagine(self, deter: torch.Tensor, stoch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Roll the prior H steps from N start states with the actor: feats (H + 1, N, F), actions (H, N)."""
+        feats, acts = [feat_of(deter, stoch)], []
+        for _ in range(self.cfg.train.horizon):
+            a = sample_index(self.actor(feats[-1]).exp())
+            deter, prior = self.wm.rssm.img_step(deter, stoch, F.one_hot(a, 10).float())
+            stoch = self.wm.rssm.sample(prior)
+            feats.append(feat_of(deter, stoch))
+            acts.append(a)
+        return torch.stack(feats), torch.stack(acts)
+
+    def actor_critic_loss(self, lat: dict, b: dict) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        tr = self.cfg.train
+        start_w = (b["mask"] * (1 - b["is_terminal"].float())).flatten()  # no imagining past a terminal
+        with torch.no_grad():
+            feats, acts = self.imagine(lat["deter"].flatten(0, 1).detach(), lat["stoch"].flatten(0, 1).detach())
+            reward = self.twohot.decode(self.wm.reward(feats[1:]))
+            disc = tr.gamma * torch.sigmoid(self.wm.cont(feats[1:]).squeeze(-1))
+            value = self.twohot.decode(self.critic(feats))
+            ret = lambda_return(reward, disc, value, tr.lam)  # (H, N)
+            weight = start_w * torch.cumprod(torch.cat([torch.ones_like(disc[:1]), disc[:-1]]), 0)
+            lo, hi = torch.quantile(ret.flatten(), torch.tensor([0.05, 0.95], device=ret.device))
+            self.retnorm.mul_(tr.retnorm_decay).add_((1 - tr.retnorm_decay) * torch.stack([lo, hi]))
+            scale = torch.clamp(self.retnorm[1] - self.retnorm[0], min=1.0)
+            adv = (ret - value[:-1]) / scale
+            slow = self.slow_critic(feats[:-1]).softmax(-1)
+        logp = self.actor(feats[:-1])  # (H, N, A)
+        ent = -(logp.exp() * logp).sum(-1)
+        logp_a = logp.gather(-1, acts.unsqueeze(-1)).squeeze(-1)
+        actor_loss = -(weight * (logp_a * adv + tr.entropy * ent)).mean()
+        crit_logits = self.critic(feats[:-1])
+        crit = self.twohot.loss(crit_logits, ret) - tr.slowreg * (slow * crit_logits.log_softmax(-1)).sum(-1)
+        critic_loss = (weight * crit).mean()
+        return actor_loss, critic_loss, {"actor": actor_loss.detach(), "critic": critic_loss.detach(),
+                                         "entropy": ent.mean().detach(), "imag_return": ret.mean().detach(),
+                                         "imag_reward": reward.mean().detach(), "return_scale": scale}
+
+    def update(self, seq: dict, weights: np.ndarray | None = None, where: str = "") -> tuple[dict, np.ndarray]:
+        """One update of world model, actor and critic on a (B, T) batch; weights (B,) are importance
+        weights of prioritised replay. Returns the logged scalars and each sequence's model loss."""
+        tr, mc = self.cfg.train, self.cfg.method_cfg
+        b = self.to_tensors(seq)
+        w = None if weights is None else torch.as_tensor(weights)
+        with self._autocast():
+            wm_loss, logs, lat, seq_loss, t_lat = self.student_loss(b, w)
+        check_finite({"world_model": wm_loss}, where)
+        self.opt_wm.zero_grad(set_to_none=True)
+        wm_loss.backward()
+        logs["wm/grad_norm"] = nn.utils.clip_grad_norm_(self.wm.parameters(), tr.wm_clip)
+        self.opt_wm.step()
+        with self._autocast():
+            actor_loss, critic_loss, ac_logs = self.actor_critic_loss(lat, b)
+        if self.teacher is not None and mc.policy_distill:
+            feat_s = feat_of(lat["deter"], lat["stoch"]).detach()
+            with torch.no_grad():
+                t_logp = self.teacher.actor(feat_of(t_lat["deter"], t_lat["stoch"]))
+            pd = ((t_logp.exp() * (t_logp - self.actor(feat_s))).sum(-1) * b["mask"]).sum() / b["mask"].sum()
+            actor_loss = actor_loss + self.cfg.distill.policy * pd
+            logs["distill/policy"] = pd.detach()
+        check_finite({"actor": actor_loss, "critic": critic_loss}, where)
+        self.opt_actor.zero_grad(set_to_none=True)
+        self.opt_critic.zero_grad(set_to_none=True)
+        (actor_loss + critic_loss).backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), tr.ac_clip)
+        nn.utils.clip_grad_norm_(self.critic.parameters(), tr.ac_clip)
+        self.opt_actor.step()
+        self.opt_critic.step()
+        with torch.no_grad():
+            for s, p in zip(self.slow_critic.parameters(), self.critic.parameters()):
+                s.lerp_(p, tr.slow_rate)
+        logs.update({f"ac/{k}": v for k, v in ac_logs.items()})
+        return {k: float(v) for k, v in logs.items()}, seq_loss.cpu().numpy()
+
+
+# =====================================================================================================
+# Training: collect with the current actor, replay at `train_ratio`, checkpoint atomically, resume.
+# =====================================================================================================
+
+CKPT_FORMAT = 1
+RESUME_FREE_KEYS = {"out", "device", "teacher", "train.threads", "train.env_steps", "train.eval_every",
+                    "train.eval_episodes", "train.log_every", "train.ckpt_every"}
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def resolve(path: str | Path) -> Path:
+    p = Path(path)
+    return p if p.is_absolute() else ROOT / p
+
+
+def run_dir(cfg: Config) -> Path:
+    return resolve(cfg.out) / cfg.task / cfg.method / f"seed{cfg.seed}"
+
+
+def teacher_path(cfg: Config) -> Path:
+    return resolve(cfg.teacher) if cfg.teacher else resolve(cfg.out) / cfg.task / "dense" / f"seed{cfg.seed}" / "checkpoint.pt"
+
+
+def save_checkpoint(path: Path, payload: dict) -> None:
+    """Atomic: write a temp file in the same folder, then rename over the old checkpoint."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict:
+    if not path.exists():
+        raise RpwdError(f"no checkpoint at {path}")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated, not a zip, foreign pickle...
+        raise RpwdError(f"corrupt checkpoint {path} ({type(e).__name__}); not loaded") from None
+    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT or "agent" not in ck:
+        raise RpwdError(f"{path} is not an rpwd checkpoint (format {CKPT_FORMAT}); not loaded")
+    return ck
+
+
+def config_from_checkpoint(ck: dict) -> Config:
+    return build_dataclass(Config, yaml.safe_load(ck["config"]))
+
+
+def load_teacher(cfg: Config) -> Agent:
+    """The frozen teacher: same task, same latent shapes, eval mode, no gradients."""
+    path = teacher_path(cfg)
+    if not path.exists():
+        raise RpwdError(f"method {cfg.method} needs a teacher checkpoint, none at {path}; make it with: "
+                        f"python rpwd.py --stage teacher --task {cfg.task} --preset {cfg.preset} --seed {cfg.seed}")
+    ck = load_checkpoint(path)
+    tcfg = config_from_checkpoint(ck)
+    if tcfg.task != cfg.task:
+        raise RpwdError(f"teacher {path} was trained on task {tcfg.task!r}, not {cfg.task!r}")
+    if tcfg.method != "dense":
+        raise RpwdError(f"teacher {path} is a {tcfg.method!r} run; a teacher is a 'dense' run")
+    mine, theirs = latent_shapes(cfg), latent_shapes(tcfg)
+    diff = [f"{k} {theirs[k]} (teacher) vs {mine[k]} (student)" for k in mine if mine[k] != theirs[k]]
+    if diff:
+        raise RpwdError(f"teacher {path} has other latent sizes: {', '.join(diff)}")
+    teacher = Agent(tcfg)
+    teacher.load_state_dict(ck["agent"])
+    teacher.eval()
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    return teacher
+
+
+class Progress:
+    """One status line: env steps, rate, ETA and the last episode; redrawn in place on a terminal."""
+
+    def __init__(self, label: str, total: int, start: int):
+        self.label, self.total, self.start = label, total, start
+        self.last = time.time()
+        self.tty = sys.stderr.isatty()
+
+    def show(self, step: int, updates: int, u0: int, extra: str, force: bool = False) -> None:
+        now = time.time()
+        if not force and now - self.last < (1.0 if self.tty else 30.0):
+            return
+        # rates over the last window, so the ETA follows the current phase (prefill is much faster)
+        el = max(now - self.last, 1e-9)
+        prev_step, prev_upd = getattr(self, "_prev", (self.start, u0))
+        sps, ups = (step - prev_step) / el, (updates - prev_upd) / el
+        self.last, self._prev = now, (step, updates)
+        eta = (self.total - step) / sps if sps > 0 else float("inf")
+        eta_s = "?" if not math.isfinite(eta) else f"{int(eta // 60)}m{int(eta % 60):02d}s"
+        frac = step / max(self.total, 1)
+        bar = "#" * int(20 * frac) + "-" * (20 - int(20 * frac))
+        line = (f"{self.label} [{bar}] {step}/{self.total} env steps | {sps:.0f} env/s | {ups:.2f} upd/s | "
+                f"ETA {eta_s} | {extra}")
+        sys.stderr.write(("\r" + line + "\033[K") if self.tty else line + "\n")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            sys.stderr.write("\n")
+
+
+def episode_metrics(infos: list[dict]) -> dict:
+    """Per-episode numbers the paper reports, from the info trace (reset info first)."""
+    steps = infos[1:]
+    m = {"success": float(infos[-1]["success"]), "collisions": float(sum(i["collision"] for i in steps)),
+         "lane_invasions": float(sum(i["lane_invasion"] for i in steps)),
+         "km": float(sum(i["distance"] for i in steps)) / 1000.0,
+         "off_centre": float(np.mean([abs(i["lateral_offset"]) for i in steps])) if steps else 0.0,
+         "steps": len(steps), "termination": infos[-1].get("termination", "")}
+    if "overtaken" in infos[-1]:
+        m["overtaken"] = float(any(i["overtaken"] for i in infos))
+        m["exceed"] = float(any(i["exceed"] for i in infos))
+    return m
+
+
+def aggregate(episodes: list[dict]) -> dict:
+    """Success/overtaken/exceed in %, events per km over the total distance, off-centre as the mean of
+    per-episode step means."""
+    km = sum(e["km"] for e in episodes)
+    out = {"episodes": len(episodes), "success": 100.0 * float(np.mean([e["success"] for e in episodes])),
+           "coll_per_km": sum(e["collisions"] for e in episodes) / km if km > 0 else 0.0,
+           "lane_inv_per_km": sum(e["lane_invasions"] for e in episodes) / km if km > 0 else 0.0,
+           "off_centre": float(np.mean([e["off_centre"] for e in episodes])), "km": km}
+    for k in ("overtaken", "exceed"):
+        if all(k in e for e in episodes):
+            out[k] = 100.0 * float(np.mean([e[k] for e in episodes]))
+    if all("return" in e for e in episodes):
+        out["return"] = float(np.mean([e["return"] for e in episodes]))
+    return out
+
+
+def policy_episodes(agent: Agent, cfg: Config, split: str, episodes: int | None, seed: int = 0) -> list[dict]:
+    """Greedy episodes cycling through the split's routes (every route once when episodes is None)."""
+    env = make_env(cfg.task, split, cfg.method_cfg.reward, **dataclasses.asdict(cfg.env))
+    n = len(env.routes) if episodes is None else episodes
+    out = []
+    for e in range(n):
+        state = [None]
+
+        def act(obs, info):
+            a, state[0] = agent.policy_step(obs, state[0], greedy=True)
+            return a
+        ep = run_episode(env, act, route=e % len(env.routes), seed=seed + e)
+        out.append({**episode_metrics(ep["infos"]), "return": ep["return"], "route": env.routes[e % len(env.routes)].name})
+    return out
+
+
+def train(cfg: Config, argv: list[str] | None = None) -> Path:
+    """Train cfg.method on cfg.task; resumes from the run directory's checkpoint. Returns the run dir."""
+    tr, mc = cfg.train, cfg.method_cfg
+    rd = run_dir(cfg)
+    rd.mkdir(parents=True, exist_ok=True)
+    ckpt_path = rd / "checkpoint.pt"
+    torch.set_num_threads(tr.threads)
+    torch.manual_seed(cfg.seed)
+    label = f"{cfg.method} {cfg.task} seed{cfg.seed}"
+    teacher = load_teacher(cfg) if (mc.distill or mc.init_from_teacher or mc.policy_distill) else None
+    agent = Agent(cfg)
+    env = make_env(cfg.task, "train", mc.reward, **dataclasses.asdict(cfg.env))
+    replay = Replay(tr.replay_capacity, env.observation_space["bev"].shape, cfg.seed, tr.prioritized, tr.alpha, tr.beta)
+    rng = np.random.default_rng(cfg.seed)
+    st = {"step": 0, "updates": 0, "episodes": 0, "credit": 0.0, "wall": 0.0, "finished": False}
+    cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
+    if ckpt_path.exists():
+        ck = load_checkpoint(ckpt_path)
+        old, new = flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg))
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUME_FREE_KEYS)
+        if diff:
+            raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
+                            f"use another --out or remove the run directory")
+        st = dict(ck["state"])
+        if st["finished"] and st["step"] >= tr.env_steps:
+            print(f"{label}: already finished at {st['step']} env steps; nothing to do ({rd})")
+            return rd
+        st["finished"] = False
+        agent.load_state_dict(ck["agent"])
+        for name in ("opt_wm", "opt_actor", "opt_critic"):
+            getattr(agent, name).load_state_dict(ck[name])
+        replay.load_state_dict(ck["replay"])
+        rng.bit_generator.state = ck["rng"]["numpy"]
+        torch.set_rng_state(ck["rng"]["torch"])
+        mpath = rd / "metrics.jsonl"  # rows logged after the checkpoint are redone from here
+        kept = [l for l in mpath.read_text().splitlines() if l and json.loads(l)["step"] <= st["step"]] if mpath.exists() else []
+        mpath.write_text("".join(l + "\n" for l in kept))
+        print(f"{label}: resuming from {ckpt_path} at env step {st['step']}, update {st['updates']}")
+    else:
+        (rd / "config.yaml").write_text(cfg_yaml)
+        (rd / "argv.json").write_text(json.dumps({"argv": argv if argv is not None else sys.argv,
+                                                  "machine": machine_info()}, indent=2))
+        (rd / "metrics.jsonl").write_text("")
+        if teacher is not None and mc.init_from_teacher:  # ablation: start from the teacher's world model,
+            sd = {k: v for k, v in teacher.wm.state_dict().items() if not k.startswith("reward.")}
+            agent.wm.load_state_dict(sd, strict=False)  # except the reward head (dense vs sparse)
+    agent.teacher = teacher if (mc.distill or mc.policy_distill) else None
+
+    def checkpoint() -> None:
+        save_checkpoint(ckpt_path, {
+            "format": CKPT_FORMAT, "config": cfg_yaml, "state": dict(st), "latent": latent_shapes(cfg),
+            "agent": agent.state_dict(), "opt_wm": agent.opt_wm.state_dict(),
+            "opt_actor": agent.opt_actor.state_dict(), "opt_critic": agent.opt_critic.state_dict(),
+            "replay": replay.state_dict(), "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}})
+
+    def log(row: dict) -> None:
+        with open(rd / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    k_plus_1 = cfg.her.k + 1 if mc.her else 1
+    base_batch = max(1, tr.batch_size // k_plus_1)  # HER copies count toward the batch: same compute
+    per_update = base_batch * k_plus_1 * tr.seq_len
+    her_rng = np.random.default_rng(cfg.seed + 7)
+    prog = Progress(label, tr.env_steps, st["step"])
+    u0, t_start, wall0 = st["updates"], time.time(), st["wall"]
+    sums: dict[str, float] = {}
+    n_sums, recent = 0, []
+    obs, info, pstate, ep_ret = None, None, None, 0.0
+    while st["step"] < tr.env_steps:
+        if obs is None:
+            obs, info = env.reset(seed=cfg.seed * 100_003 + st["episodes"])
+            pstate, ep_ret = None, 0.0
+            replay.add({"bev": obs["bev"], "flags": obs["flags"], "goal": obs["goal"], "action": 0, "reward": 0.0,
+                        "is_first": True, "is_terminal": False, "achieved_goal": info["achieved_goal"],
+                        "desired_goal": info["desired_goal"], "heading": info["heading"]})
+        if st["step"] < tr.prefill:
+            a = int(rng.integers(10))
+        else:
+            a, pstate = agent.policy_step(obs, pstate)
+        obs, r, term, trunc, info = env.step(a)
+        st["step"] += 1
+        ep_ret += r
+        replay.add({"bev": obs["bev"], "flags": obs["flags"], "goal": obs["goal"], "action": a, "reward": r,
+                    "is_first": False, "is_terminal": term, "achieved_goal": info["achieved_goal"],
+                    "desired_goal": info["desired_goal"], "heading": info["heading"]})
+        if term or trunc:
+            st["episodes"] += 1
+            recent = (recent + [(ep_ret, float(info["success"]))])[-20:]
+            obs = None
+        if st["step"] >= tr.prefill:
+            st["credit"] += tr.train_ratio / per_update
+            while st["credit"] >= 1.0:
+                seq, starts, weights = replay.sample(base_batch, tr.seq_len)
+                if mc.her:
+                    seq = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env, tr.reward_scale)
+                    weights = np.repeat(weights, k_plus_1)
+                logs, seq_loss = agent.update(seq, weights if tr.prioritized else None,
+                                              where=f"update {st['updates'] + 1} of {ckpt_path.parent}")
+                replay.update_priorities(starts, seq_loss[::k_plus_1])
+                st["credit"] -= 1.0
+                st["updates"] += 1
+                for k, v in logs.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                n_sums += 1
+                if st["updates"] % tr.ckpt_every == 0:
+                    st["wall"] = wall0 + time.time() - t_start
+                    checkpoint()
+        if st["step"] % tr.log_every == 0 or st["step"] == tr.env_steps:
+            st["wall"] = wall0 + time.time() - t_start
+            row = {"step": st["step"], "updates": st["updates"], "episodes": st["episodes"], "wall_s": round(st["wall"], 1),
+                   **{k: v / max(n_sums, 1) for k, v in sums.items()}}
+            if recent:
+                row["train/return"] = float(np.mean([x[0] for x in recent]))
+                row["train/success"] = 100.0 * float(np.mean([x[1] for x in recent]))
+            log(row)
+            sums, n_sums = {}, 0
+        if st["step"] % tr.eval_every == 0 or st["step"] == tr.env_steps:
+            ev = aggregate(policy_episodes(agent, cfg, "train", tr.eval_episodes, seed=10_000 + st["step"]))
+            log({"step": st["step"], "updates": st["updates"], "wall_s": round(wall0 + time.time() - t_start, 1),
+                 **{f"eval/{k}": v for k, v in ev.items()}})
+        last = f"ret {recent[-1][0]:.0f} | succ(20) {100 * np.mean([x[1] for x in recent]):.0f}%" if recent else "prefill"
+        prog.show(st["step"], st["updates"], u0, last)
+    prog.show(st["step"], st["updates"], u0, "done", force=True)
+    prog.close()
+    st["wall"], st["finished"] = wall0 + time.time() - t_start, True
+    checkpoint()
+    print(f"{label}: finished {st['step']} env steps, {st['updates']} updates in {st['wall']:.0f}s -> {rd}")
+    return rd
+
+
+# =====================================================================================================
+# Evaluation and report: deterministic episodes over every route of a split, the paper's metrics,
+# mean +- std across seeds, and tables laid out like the paper's Tables I-IV.
+# =====================================================================================================
+
+SPLIT_NAMES = {"train": "seen", "test": "unseen"}
+LANE_METRICS = ("success", "coll_per_km", "lane_inv_per_km", "off_centre")
+OVERTAKE_METRICS = ("success", "overtaken", "exceed", "coll_per_km", "lane_inv_per_km", "off_centre")
+METRIC_NAMES = {"success": "Success [%]", "overtaken": "Overtaken [%]", "exceed": "Exceed [%]",
+                "coll_per_km": "Coll./km", "lane_inv_per_km": "Lane inv./km", "off_centre": "Off-centre [m]"}
+METHOD_NAMES = {"dense": "Dense", "sparse": "Sparse", "sparse_her": "Sparse + HER", "sparse_d_her": "Sparse + D + HER",
+                "sparse_d": "Sparse + D (ours)", "sparse_init": "Sparse + teacher init", "sparse_pd": "Sparse + policy distill."}
+# The paper's Tables I-IV: PAPER[task][method][seen|unseen][metric] = (mean, std). Empty where not reported.
+_P = lambda *xs: tuple(zip(xs[0::2], xs[1::2]))
+PAPER = {
+    "lane": {m: {"seen": dict(zip(LANE_METRICS, s)), "unseen": dict(zip(LANE_METRICS, u))} for m, s, u in [
+        ("dense", _P(69.51, 4.99, 2.61, 3.69, 25.64, 2.42, 0.079, 0.003), _P(40.30, 1.96, 10.0, 0.13, 68.76, 40.71, 0.82, 0.02)),
+        ("sparse", _P(0.0, 0.0, 25.00, 1.66, 248.17, 3.58, 0.293, 0.031), _P(1.17, 1.65, 22.94, 2.72, 225.58, 8.14, 0.970, 0.061)),
+        ("sparse_her", _P(66.34, 3.12, 0.48, 0.60, 158.94, 2.90, 0.392, 0.006), _P(45.52, 2.05, 16.87, 1.42, 168.40, 3.66, 0.706, 0.009)),
+        ("sparse_d_her", _P(0.0, 0.0, 26.44, 2.67, 280.26, 25.66, 0.261, 0.021), _P(1.68, 1.41, 17.33, 4.07, 188.49, 33.70, 0.836, 0.088)),
+        ("sparse_d", _P(92.48, 3.83, 0.41, 0.33, 27.72, 1.36, 0.071, 0.001), _P(49.52, 1.40, 9.68, 0.39, 68.97, 40.93, 0.736, 0.014)),
+    ]},
+    "overtake": {m: {"seen": dict(zip(("success", "overtaken", "coll_per_km", "lane_inv_per_km"), s)),
+                     "unseen": dict(zip(OVERTAKE_METRICS, u))} for m, s, u in [
+        ("dense", _P(95.29, 1.03, 71.24, 0.43, 2.93, 0.53, 126.33, 1.47), _P(0.23, 0.22, 0.68, 0.25, 8.25, 0.26, 28.49, 1.64, 387.84, 13.10, 0.630, 0.004)),
+        ("sparse", _P(0.0, 0.0, 0.0, 0.0, 36.11, 0.47, 170.26, 6.33), _P(0.0, 0.0, 0.0, 0.0, 11.83, 1.95, 25.67, 0.55, 191.55, 12.34, 0.407, 0.003)),
+        ("sparse_her", _P(1.06, 0.55, 13.30, 1.44, 16.98, 1.67, 299.55, 1.32), _P(0.34, 0.24, 0.17, 0.24, 44.61, 0.60, 20.51, 0.64, 517.44, 8.40, 0.657, 0.003)),
+        ("sparse_d_her", _P(0.0, 0.0, 0.0, 0.0, 79.88, 0.37, 207.94, 7.41), _P(0.0, 0.0, 0.37, 0.26, 34.76, 4.12, 40.14, 3.43, 277.23, 17.29, 0.558, 0.009)),
+        ("sparse_d", _P(93.15, 0.43, 93.28, 0.48, 6.09, 0.42, 117.29, 0.23), _P(6.17, 0.85, 11.03, 0.79, 19.63, 0.35, 27.31, 0.47, 304.65, 0.86, 0.498, 0.002)),
+    ]},
+}
+
+
+def load_agent(run: str | Path) -> tuple[Agent, Config, dict]:
+    ck = load_checkpoint(resolve(run) / "checkpoint.pt")
+    cfg = config_from_checkpoint(ck)
+    agent = Agent(cfg)
+    agent.load_state_dict(ck["agent"])
+    agent.eval()
+    return agent, cfg, ck
+
+
+def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = None, seed: int = 0) -> dict:
+    """Greedy episodes over every route of the split(s) (episodes=None: each route once); writes
+    run_dir/eval.json with per-route and aggregate metrics."""
+    check_choice("split", split, SPLITS + ("both",))
+    rd = resolve(run_dir)
+    agent, cfg, ck = load_agent(rd)
+    torch.manual_seed(seed)
+    result = {"run": str(rd), "task": cfg.task, "method": cfg.method, "seed": cfg.seed, "env_steps": ck["state"]["step"],
+              "finished": ck["state"]["finished"], "eval_seed": seed, "splits": {}}
+    for sp in (SPLITS if split == "both" else (split,)):
+        eps = policy_episodes(agent, cfg, sp, episodes, seed=seed)
+        routes = {}
+        for e in eps:
+            routes.setdefault(e["route"], []).append(e)
+        result["splits"][sp] = {"aggregate": aggregate(eps), "routes": {r: aggregate(v) for r, v in routes.items()},
+                                "episodes": eps}
+    (rd / "eval.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def write_video(run_dir: str | Path, split: str = "train", route: int = 0, seed: int = 0) -> Path:
+    """One greedy episode: real BEV frames beside the world model's reconstruction from the posterior."""
+    rd = resolve(run_dir)
+    agent, cfg, _ = load_agent(rd)
+    env = make_env(cfg.task, split, cfg.method_cfg.reward, **dataclasses.asdict(cfg.env))
+    obs, info = env.reset(seed=seed, options={"route": route})
+    state, frames, done = None, [], False
+    while not done:
+        a, state = agent.policy_step(obs, state, greedy=True)
+        with torch.no_grad():
+            recon, _ = agent.decode(feat_of(state[0], state[1]))
+        rec = ((recon[0].clamp(-0.5, 0.5) + 0.5) * 255).round().to(torch.uint8).permute(1, 2, 0).numpy()
+        frames.append(np.concatenate([obs["bev"].transpose(1, 2, 0), np.full((rec.shape[0], 2, 3), 255, np.uint8), rec], 1))
+        obs, _, term, trunc, info = env.step(a)
+        done = term or trunc
+    path = rd / f"video_{split}_{route}.mp4"
+    h, w = frames[0].shape[:2]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10, (w * 4, h * 4))
+    for f in frames:
+        vw.write(cv2.cvtColor(cv2.resize(f, (w * 4, h * 4), interpolation=cv2.INTER_NEAREST), cv2.COLOR_RGB2BGR))
+    vw.release()
+    return path
+
+
+@torch.no_grad()
+def open_loop(agent: Agent, episode: dict, context: int = 5, horizon: int = 15) -> dict:
+    """Posterior reconstructions of an episode's first `context` frames, then the prior imagined
+    open-loop for `horizon` more steps under the actions actually taken: rows of (H, W, 3) uint8 frames
+    `real`, `recon` (context steps from the posterior, then imagined) for plotting side by side.
+    episode: {"frames": [(3, H, W) uint8], "actions": [a_0, ...], "obs": [obs dicts]} as run_episode gives."""
+    n = min(context + horizon, len(episode["obs"]))
+    obs = episode["obs"][:n]
+    seq = {"bev": np.stack([o["bev"] for o in obs])[None], "flags": np.stack([o["flags"] for o in obs])[None],
+           "goal": np.stack([o["goal"] for o in obs])[None], "action": np.array([[0] + list(episode["actions"][:n - 1])]),
+           "is_first": np.eye(1, n, dtype=bool), "reward": np.zeros((1, n), np.float32)}
+    b = agent.to_tensors(seq)
+    lat = agent.observe({k: v[:, :context] for k, v in b.items()})
+    deter, stoch = lat["deter"][:, -1], lat["stoch"][:, -1]
+    feats = [feat_of(lat["deter"][0], lat["stoch"][0])]
+    for t in range(context, n):
+        deter, prior = agent.wm.rssm.img_step(deter, stoch, F.one_hot(b["action"][:, t], 10).float())
+        stoch = agent.wm.rssm.sample(prior)
+        feats.append(feat_of(deter, stoch))
+    img, _ = agent.decode(torch.cat(feats))
+    to_u8 = lambda x: ((x.clamp(-0.5, 0.5) + 0.5) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    return {"real": seq["bev"][0].transpose(0, 2, 3, 1), "recon": to_u8(img), "context": context}
+
+
+def mean_std(xs) -> dict:
+    xs = [float(x) for x in xs]
+    return {"mean": float(np.mean(xs)), "std": float(np.std(xs))}
+
+
+def summarize(runs: str | Path) -> dict:
+    """summary[task][method][seen|unseen][metric] = {mean, std} across seeds, with n_seeds per split."""
+    summary: dict = {}
+    for path in sorted(resolve(runs).glob("*/*/seed*/eval.json")):
+        ev = json.loads(path.read_text())
+        for sp, block in ev["splits"].items():
+            node = summary.setdefault(ev["task"], {}).setdefault(ev["method"], {}).setdefault(SPLIT_NAMES[sp], {})
+            node.setdefault("_seeds", []).append(block["aggregate"])
+    for task in summary.values():
+        for method in task.values():
+            for sp, node in method.items():
+                rows = node.pop("_seeds")
+                node.update({k: mean_std([r[k] for r in rows]) for k in rows[0] if k not in ("episodes",)
+                             and all(k in r for r in rows)})
+                node["n_seeds"] = len(rows)
+    return summary
+
+
+def _cell(d: dict | None, key: str, digits: int) -> str:
+    if not d or key not in d:
+        return "–"
+    v = d[key]
+    mean, std = (v["mean"], v["std"]) if isinstance(v, dict) else v
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def markdown_tables(summary: dict) -> str:
+    """Tables I-IV of the paper with the kit's numbers, each cell 'kit | paper'."""
+    digits = {"success": 1, "overtaken": 1, "exceed": 1, "coll_per_km": 2, "lane_inv_per_km": 1, "off_centre": 3}
+    out = []
+    layouts = [("lane", "I", "Lane following, unseen routes", [("unseen", m) for m in LANE_METRICS]),
+               ("lane", "II", "Lane following, seen vs unseen routes", [(s, m) for m in LANE_METRICS for s in ("seen", "unseen")]),
+               ("overtake", "III", "Overtaking, unseen routes", [("unseen", m) for m in OVERTAKE_METRICS]),
+               ("overtake", "IV", "Overtaking, seen vs unseen routes",
+                [(s, m) for m in ("success", "overtaken", "coll_per_km", "lane_inv_per_km") for s in ("seen", "unseen")])]
+    for task, num, title, cols in layouts:
+        methods = [m for m in METHOD_NAMES if m in summary.get(task, {}) or m in PAPER[task]]
+        n = {m: summary.get(task, {}).get(m, {}).get("unseen", {}).get("n_seeds", 0) for m in methods}
+        out.append(f"### Table {num}: {title} (kit | paper)\n")
+        out.append("| Method | seeds | " + " | ".join(f"{METRIC_NAMES[m]} {s}" if len({c[0] for c in cols}) > 1 else METRIC_NAMES[m]
+                                                 for s, m in cols) + " |")
+        out.append("|---|---|" + "---|" * len(cols))
+        for m in methods:
+            kit, paper = summary.get(task, {}).get(m, {}), PAPER[task].get(m, {})
+            cells = [f"{_cell(kit.get(s), k, digits[k])} \\| {_cell(paper.get(s), k, digits[k])}" for s, k in cols]
+            out.append(f"| {METHOD_NAMES[m]} | {n[m]} | " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def plot_report(runs: Path, summary: dict, out: Path) -> list[Path]:
+    """Learning curves (eval success vs env steps, band = std across seeds) and seen/unseen bars."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    paths = []
+    for task in summary:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        for method in summary[task]:
+            curves = []
+            for mpath in sorted((runs / task / method).glob("seed*/metrics.jsonl")):
+                rows = [json.loads(l) for l in mpath.read_text().splitlines() if '"eval/success"' in l]
+                curves.append({r["step"]: r["eval/success"] for r in rows})
+            steps = sorted(set.intersection(*[set(c) for c in curves])) if curves else []
+            if not steps:
+                continue
+            ys = np.array([[c[s] for s in steps] for c in curves])
+            ax.plot(steps, ys.mean(0), label=METHOD_NAMES.get(method, method))
+            ax.fill_between(steps, ys.mean(0) - ys.std(0), ys.mean(0) + ys.std(0), alpha=0.2)
+        ax.set(xlabel="env steps", ylabel="eval success on seen routes [%]", title=f"{task}: learning curves")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        paths.append(out / f"curves_{task}.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+        keys = ["success", "coll_per_km", "lane_inv_per_km"]
+        fig, axes = plt.subplots(1, len(keys), figsize=(11, 3.2))
+        methods = list(summary[task])
+        for ax, key in zip(axes, keys):
+            for j, sp in enumerate(("seen", "unseen")):
+                vals = [summary[task][m].get(sp, {}).get(key, {"mean": 0, "std": 0}) for m in methods]
+                ax.bar(np.arange(len(methods)) + 0.4 * j, [v["mean"] for v in vals], 0.4,
+                       yerr=[v["std"] for v in vals], label=sp)
+            ax.set_xticks(np.arange(len(methods)) + 0.2, [METHOD_NAMES.get(m, m) for m in methods], rotation=30,
+                          ha="right", fontsize=7)
+            ax.set_title(METRIC_NAMES[key])
+        axes[0].legend(fontsize=7)
+        fig.suptitle(f"{task}: seen vs unseen")
+        fig.tight_layout()
+        paths.append(out / f"bars_{task}.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+    return paths
+
+
+def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
+    runs, out = resolve(runs), resolve(out)
+    summary = summarize(runs)
+    if not summary:
+        raise RpwdError(f"no eval.json under {runs}/<task>/<method>/seed*/; run --stage eval first")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "tables.md").write_text(markdown_tables(summary))
+    plot_report(runs, summary, out)
+    return summary
+
+
+MATRIX_METHODS = ("sparse", "sparse_her", "sparse_d", "sparse_d_her")
+ABLATIONS = ("sparse_init", "sparse_pd")
+
+
+def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs", results: str = "results",
+           overrides: list | None = None) -> dict:
+    """Teachers, then every student (ablations on lane), eval, report. Finished runs are skipped and
+    unfinished ones resume, so it can be stopped and restarted at any time."""
+    for task in tasks:
+        plan = [("dense", s) for s in seeds]
+        plan += [(m, s) for m in MATRIX_METHODS + (ABLATIONS if task == "lane" else ()) for s in seeds]
+        for method, seed in plan:
+            cfg = load_config(preset, task, method, merge({"seed": seed, "out": out}, parse_sets(overrides)))
+            rd = train(cfg)
+            ev = rd / "eval.json"
+            ck_mtime = (rd / "checkpoint.pt").stat().st_mtime
+            if not ev.exists() or ev.stat().st_mtime < ck_mtime:
+                evaluate(rd)
+                print(f"evaluated {rd}")
+    return report(out, results)
 
 
 # =====================================================================================================
@@ -881,6 +2069,100 @@ def bench_env(steps: int = 2000, repeats: int = 3, size: int = 64) -> dict:
             "reference_config": "racetrack-v0, GrayscaleObservation, policy 10 Hz, simulation 20 Hz (2 substeps, as rpwd)"}
 
 
+def _median_time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None) -> dict:
+    """Update rates of one preset's sizes on a replay filled to capacity (so peak RSS is honest)."""
+    import resource
+    cfg = load_config(preset, "lane", "dense", overrides)
+    tr = cfg.train
+    torch.set_num_threads(tr.threads)
+    torch.manual_seed(0)
+    agent = Agent(cfg)
+    env = make_env("lane", bev_size=cfg.env.bev_size)
+    replay = Replay(tr.replay_capacity, env.observation_space["bev"].shape, 0)
+    obs, info = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    frames = []
+    for i in range(min(tr.replay_capacity, 2000)):  # real frames, then repeated to fill the ring
+        a = int(rng.integers(10)) if i % 3 else 7
+        obs, r, term, trunc, info = env.step(a)
+        frames.append({"bev": obs["bev"], "flags": obs["flags"], "goal": obs["goal"], "action": a, "reward": r,
+                       "is_first": False, "is_terminal": term, "achieved_goal": info["achieved_goal"],
+                       "desired_goal": info["desired_goal"], "heading": info["heading"]})
+        if term or trunc:
+            obs, info = env.reset()
+    for i in range(tr.replay_capacity):
+        replay.add(frames[i % len(frames)])
+    seq, _, _ = replay.sample(tr.batch_size, tr.seq_len)
+    b = agent.to_tensors(seq)
+
+    def wm_update():
+        with agent._autocast():
+            loss, _, lat, _ = agent.world_model_loss(b)
+        agent.opt_wm.zero_grad()
+        loss.backward()
+        agent.opt_wm.step()
+        return lat
+
+    lat = {k: v.detach() for k, v in wm_update().items()}
+    n_start = lat["deter"].shape[0] * lat["deter"].shape[1]
+
+    def imagine():
+        with torch.no_grad(), agent._autocast():
+            agent.imagine(lat["deter"].flatten(0, 1), lat["stoch"].flatten(0, 1))
+
+    def ac_update():
+        with agent._autocast():
+            a, c, _ = agent.actor_critic_loss(lat, b)
+        agent.opt_actor.zero_grad()
+        agent.opt_critic.zero_grad()
+        (a + c).backward()
+        agent.opt_actor.step()
+        agent.opt_critic.step()
+
+    t_wm, t_im, t_ac = (_median_time(f, repeats) for f in (wm_update, imagine, ac_update))
+    t_full = _median_time(lambda: agent.update(seq), repeats)
+    steps = tr.batch_size * tr.seq_len
+    return {"preset": preset, "overrides": overrides or [], "batch": f"{tr.batch_size}x{tr.seq_len}",
+            "bev_size": cfg.env.bev_size, "deter": cfg.model.deter, "stoch": f"{cfg.model.stoch}x{cfg.model.classes}",
+            "cnn_depth": cfg.model.cnn_depth, "units": cfg.model.units, "horizon": tr.horizon, "bf16": tr.bf16,
+            "replay_capacity": tr.replay_capacity, "wm_updates_per_s": round(1 / t_wm, 3),
+            "imagine_per_s": round(1 / t_im, 3), "imagined_states_per_s": round(n_start * tr.horizon / t_im, 1),
+            "ac_updates_per_s": round(1 / t_ac, 3), "full_update_s": round(t_full, 4),
+            "replayed_steps_per_s": round(steps / t_full, 1),
+            "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)}
+
+
+# the dreamerv3-torch comparison point (issue: 1.6 s per update there at these sizes, 2 threads, no compile)
+REFERENCE_SIZES = ["train.batch_size=16", "train.seq_len=32", "model.deter=256", "model.stoch=16", "model.classes=16",
+                   "model.cnn_depth=16", "model.units=256", "model.hidden=256", "train.horizon=15"]
+
+
+def bench_agent(preset: str = "cpu") -> list[dict]:
+    """Each preset in its own process, so each peak RSS is its own. The paper preset only if asked."""
+    runs = [("smoke", None), ("cpu", None), ("cpu", REFERENCE_SIZES), ("cpu", REFERENCE_SIZES + ["train.bf16=false"])]
+    if preset == "paper":
+        runs.append(("paper", None))
+    out = []
+    for p, over in runs:
+        code = f"import json, rpwd; print(json.dumps(rpwd.bench_agent_one({p!r}, overrides={over!r})))"
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+        if r.returncode != 0:
+            raise RpwdError(f"agent bench of preset {p} failed: {r.stderr.strip().splitlines()[-1]}")
+        out.append(json.loads(r.stdout.strip().splitlines()[-1]))
+        print(f"bench {p} {' '.join(over or [])}: {out[-1]['full_update_s']} s/update", file=sys.stderr)
+    return out
+
+
 def machine_info() -> dict:
     import platform
     import torch
@@ -911,42 +2193,92 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+STAGES = ("teacher", "student", "eval", "report", "matrix", "render", "bench")
+STUDENT_METHODS = tuple(m for m in METHODS if m != "dense")
+
+
 def parse_args(argv=None):
     p = _Parser(description="rpwd: reward-privileged world-model distillation on highway-env")
-    p.add_argument("--stage", default="teacher", choices=["render", "bench"])
+    p.add_argument("--stage", default="teacher", choices=STAGES)
     p.add_argument("--task", default="lane", choices=TASKS)
-    p.add_argument("--split", default="train", choices=SPLITS)
+    p.add_argument("--method", default=None, help=f"student method: {', '.join(STUDENT_METHODS)} (default sparse_d)")
+    p.add_argument("--split", default=None, choices=SPLITS + ("both",), help="render: train; eval: both")
+    p.add_argument("--run", default=None, help="eval: the run directory")
+    p.add_argument("--episodes", type=int, default=None, help="eval: episodes per split (default: every route once)")
+    p.add_argument("--video", action="store_true", help="eval: also write an MP4 of BEV frames beside reconstructions")
+    p.add_argument("--runs", default="runs", help="report: root of the run directories")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="matrix: seeds")
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS, help="matrix: tasks")
     p.add_argument("--route", type=int, default=0)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output root (default: runs/ next to rpwd.py)")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. env.bev_size=128")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint (default runs/<task>/dense/seed<seed>/checkpoint.pt)")
+    p.add_argument("--device", default=None, choices=["cpu", "cuda"])
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. train.env_steps=5000")
     return p.parse_args(argv)
+
+
+def config_from_args(args, method: str) -> Config:
+    cli = {"seed": args.seed}
+    for key in ("out", "teacher", "device"):
+        if getattr(args, key) is not None:
+            cli[key] = getattr(args, key)
+    return load_config(args.preset, args.task, method, merge(cli, parse_sets(args.set)))
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    argv_list = list(argv) if argv is not None else sys.argv[1:]
     try:
-        out = Path(args.out) if args.out else ROOT / "runs"
-        cfg = load_config(args.preset, args.task, "dense", args.set)
-        env_kw = dataclasses.asdict(cfg.env)
-        if args.stage == "render":
-            strip = render_strip(args.task, args.split, route=args.route, seed=args.seed, **env_kw)
-            path = out / "render" / f"{args.task}_{args.split}.png"
+        if args.stage == "teacher":
+            if args.method not in (None, "dense"):
+                raise RpwdError(f"the teacher stage trains method 'dense'; use --stage student --method {args.method}")
+            train(config_from_args(args, "dense"), argv=["rpwd.py", *argv_list])
+        elif args.stage == "student":
+            method = args.method or "sparse_d"
+            check_choice("student method", method, STUDENT_METHODS)
+            train(config_from_args(args, method), argv=["rpwd.py", *argv_list])
+        elif args.stage == "eval":
+            if not args.run:
+                raise RpwdError("--stage eval needs --run DIR (a run directory holding checkpoint.pt)")
+            res = evaluate(args.run, split=args.split or "both", episodes=args.episodes, seed=args.seed)
+            for sp, block in res["splits"].items():
+                agg = block["aggregate"]
+                print(f"{sp}: " + ", ".join(f"{k} {agg[k]:.3g}" for k in OVERTAKE_METRICS if k in agg))
+            if args.video:
+                print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
+            print(f"wrote {resolve(args.run) / 'eval.json'}")
+        elif args.stage == "report":
+            out = args.out or "results"
+            report(args.runs, out)
+            print(markdown_tables(json.loads((resolve(out) / "summary.json").read_text())))
+            print(f"wrote {resolve(out)}/summary.json, tables.md and plots")
+        elif args.stage == "matrix":
+            matrix(args.preset, args.seeds, args.tasks, out=args.out or "runs", overrides=args.set)
+        elif args.stage == "render":
+            cfg = config_from_args(args, "dense")
+            split = args.split if args.split in SPLITS else "train"
+            strip = render_strip(args.task, split, route=args.route, seed=args.seed, **dataclasses.asdict(cfg.env))
+            path = resolve(cfg.out) / "render" / f"{args.task}_{split}.png"
             path.parent.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(path), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
             print(f"wrote {path}")
         elif args.stage == "bench":
-            result = {"command": "python rpwd.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-                      "machine": machine_info(), "env": bench_env(size=cfg.env.bev_size)}
-            path = out / "bench" / "bench.json"
+            cfg = config_from_args(args, "dense")
+            result = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(),
+                      "env": bench_env(size=cfg.env.bev_size), "agent": bench_agent(args.preset)}
+            path = resolve(cfg.out) / "bench" / "bench.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(result, indent=2))
-            print(json.dumps(result["env"], indent=2))
+            print(json.dumps({k: result[k] for k in ("env", "agent")}, indent=2))
             print(f"wrote {path}")
     except RpwdError as e:
         sys.stderr.write(f"rpwd: error: {e}\n")
         return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("rpwd: interrupted; the last checkpoint is kept, rerun the same command to resume\n")
+        return 130
     return 0
 
 

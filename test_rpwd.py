@@ -388,3 +388,450 @@ def test_cli_render_and_bench(tmp_path):
     out = rpwd.bench_env(steps=50, repeats=1)
     assert set(out["speedup_vs_racetrack"]) == {"lane", "overtake"}
     assert all(v > 0 for v in out["steps_per_s"].values())
+
+
+# ----------------------------------------------------------------------------------------------------
+# Tier 1 (agent): pure pieces of the world model and actor-critic
+# ----------------------------------------------------------------------------------------------------
+
+import torch  # noqa: E402
+
+
+def smoke_cfg(tmp_path=None, method="dense", task="lane", **sets):
+    over = {"out": str(tmp_path) if tmp_path else "runs"}
+    cfg = rpwd.load_config("smoke", task, method, over)
+    for dotted, v in sets.items():
+        node = cfg
+        *parents, leaf = dotted.split("__")
+        for p in parents:
+            node = getattr(node, p)
+        setattr(node, leaf, v)
+    return cfg
+
+
+def test_symlog_and_two_hot_round_trip():
+    x = torch.tensor([-12345.0, -3.0, 0.0, 0.5, 7.0, 1e4])
+    assert torch.allclose(rpwd.symexp(rpwd.symlog(x)), x, rtol=1e-5)
+    th = rpwd.TwoHot(255)
+    enc = th.encode(x)
+    assert torch.allclose(enc.sum(-1), torch.ones(6)) and (enc > 0).sum(-1).max() <= 2
+    assert torch.allclose(th.decode(torch.log(enc + 1e-12)), x, rtol=1e-3, atol=1e-3)
+    assert torch.isclose(th.loss(torch.log(enc + 1e-12), x), -(enc * torch.log(enc + 1e-12)).sum(-1)).all()
+
+
+def test_lambda_return_by_hand():
+    r = torch.tensor([[1.0], [2.0]])
+    d = torch.tensor([[0.5], [0.5]])
+    v = torch.tensor([[0.0], [10.0], [20.0]])
+    ret = rpwd.lambda_return(r, d, v, lam=0.5)
+    # R1 = 2 + 0.5 * 20 = 12;  R0 = 1 + 0.5 * (0.5 * 10 + 0.5 * 12) = 6.5
+    assert torch.allclose(ret, torch.tensor([[6.5], [12.0]]))
+    assert torch.allclose(rpwd.lambda_return(r, d, v, lam=0.0)[0], torch.tensor([1 + 0.5 * 10.0]))
+
+
+def test_kl_with_free_bits_and_balancing():
+    rssm = rpwd.RSSM(8, 4, 5, 8, 10, 8, 0.01)
+    a = rssm.logits(torch.randn(3, 20))
+    same_dyn, same_rep = rpwd.kl_losses(a, a, 1.0)
+    assert torch.allclose(same_dyn, torch.ones(3)) and torch.allclose(same_rep, torch.ones(3))
+    post = rssm.logits(torch.randn(3, 20) * 5).requires_grad_()
+    prior = rssm.logits(torch.randn(3, 20) * 5).requires_grad_()
+    kl = rpwd.categorical_kl(post, prior)
+    dyn, rep = rpwd.kl_losses(post, prior, 0.0)
+    assert torch.allclose(dyn, kl) and torch.allclose(rep, kl) and (kl > 0).all()
+    dyn.sum().backward()
+    assert post.grad is None or torch.all(post.grad == 0)  # dyn trains only the prior
+    assert prior.grad.abs().sum() > 0
+    assert torch.allclose(rpwd.kl_losses(post, prior, 1e6)[0], torch.full((3,), 1e6))
+
+
+def _batch(cfg, B=4, T=8, seed=0):
+    env = rpwd.make_env(cfg.task, bev_size=cfg.env.bev_size)
+    replay = rpwd.Replay(2000, env.observation_space["bev"].shape, seed)
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    first = True
+    for i in range(300):
+        a = int(rng.choice([6, 7, 8, 2]))
+        obs, r, term, trunc, info = env.step(a)
+        replay.add({"bev": obs["bev"], "flags": obs["flags"], "goal": obs["goal"], "action": a, "reward": r,
+                    "is_first": first, "is_terminal": term, "achieved_goal": info["achieved_goal"],
+                    "desired_goal": info["desired_goal"], "heading": info["heading"]})
+        first = False
+        if term or trunc:
+            obs, info = env.reset()
+            first = True
+    return replay.sample(B, T)[0], replay
+
+
+def test_world_model_loss_falls_on_a_fixed_batch():
+    cfg = smoke_cfg()
+    torch.manual_seed(0)
+    agent = rpwd.Agent(cfg)
+    agent.opt_wm = torch.optim.Adam(agent.wm.parameters(), lr=1e-3)
+    seq, _ = _batch(cfg)
+    b = agent.to_tensors(seq)
+    losses = []
+    for _ in range(40):
+        loss, _, _, _ = agent.world_model_loss(b)
+        agent.opt_wm.zero_grad()
+        loss.backward()
+        agent.opt_wm.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_actor_learns_a_toy_imagined_reward():
+    """Dynamics that copy the action into deter and a reward head paying 1 for action 9: the actor's
+    probability of action 9 must rise from 10% to most of the mass."""
+    cfg = smoke_cfg()
+    cfg.train.ac_lr = 1e-3
+    torch.manual_seed(0)
+    agent = rpwd.Agent(cfg)
+    agent.opt_actor = torch.optim.Adam(agent.actor.parameters(), lr=3e-3, eps=1e-5)
+    rssm, D = agent.wm.rssm, cfg.model.deter
+    uniform = torch.log(torch.full((cfg.model.stoch, cfg.model.classes), 1.0 / cfg.model.classes))
+
+    def toy_step(deter, stoch, action):
+        return torch.nn.functional.pad(action, (0, D - 10)), uniform.expand(len(action), -1, -1)
+    rssm.img_step = toy_step
+    th = agent.twohot
+
+    class Reward(torch.nn.Module):
+        def forward(self, feat):
+            return torch.log(th.encode(feat[..., 9]) + 1e-9)
+
+    class Cont(torch.nn.Module):
+        def forward(self, feat):
+            return torch.full((*feat.shape[:-1], 1), 10.0)
+    agent.wm.reward, agent.wm.cont = Reward(), Cont()
+    B, T = 8, 4
+    lat = {"deter": torch.randn(B, T, D), "stoch": rssm.sample(rssm.logits(torch.randn(B, T, cfg.model.stoch * cfg.model.classes)))}
+    b = {"mask": torch.ones(B, T), "is_terminal": torch.zeros(B, T)}
+    feat = rpwd.feat_of(lat["deter"], lat["stoch"]).flatten(0, 1)
+    p0 = agent.actor(feat).exp()[:, 9].mean().item()
+    for _ in range(150):
+        actor_loss, critic_loss, _ = agent.actor_critic_loss(lat, b)
+        agent.opt_actor.zero_grad()
+        agent.opt_critic.zero_grad()
+        (actor_loss + critic_loss).backward()
+        agent.opt_actor.step()
+        agent.opt_critic.step()
+    p1 = agent.actor(feat).exp()[:, 9].mean().item()
+    assert p0 < 0.2 and p1 > 0.6
+
+
+def test_replay_respects_capacity_priorities_and_seed():
+    cfg = smoke_cfg()
+    seq, replay = _batch(cfg, B=5, T=8)
+    assert seq["bev"].shape == (5, 8, 3, 64, 64) and seq["bev"].dtype == np.uint8
+    assert seq["is_first"][:, 0].all()
+    a, _ = _batch(cfg, B=5, T=8, seed=0)
+    assert all(np.array_equal(a[k], seq[k]) for k in seq)  # seeded sampling
+    pr = rpwd.Replay(50, (3, 4, 4), 0, prioritized=True, alpha=1.0, beta=0.7)
+    for i in range(50):
+        pr.add({"reward": 0.0, "is_first": i == 0})
+    pr.update_priorities(np.arange(43), np.full(43, 1e-6))
+    pr.update_priorities(np.array([7]), np.array([1e3]))
+    _, starts, w = pr.sample(64, 8)
+    assert (starts == 7).mean() > 0.9 and w.max() == 1.0 and w.min() < 1.0
+
+
+# ----------------------------------------------------------------------------------------------------
+# Tier 1 (student): distillation and HER replay
+# ----------------------------------------------------------------------------------------------------
+
+
+def _teacher_and_student(method="sparse_d", same=True):
+    tcfg, scfg = smoke_cfg(method="dense"), smoke_cfg(method=method)
+    torch.manual_seed(0)
+    teacher = rpwd.Agent(tcfg)
+    torch.manual_seed(1)
+    student = rpwd.Agent(scfg)
+    if same:
+        student.load_state_dict(teacher.state_dict())
+    teacher.eval()
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    student.teacher = teacher
+    return teacher, student
+
+
+def test_distillation_is_zero_for_identical_weights_and_positive_otherwise():
+    seq, _ = _batch(smoke_cfg())
+    for same in (True, False):
+        teacher, student = _teacher_and_student(same=same)
+        b = student.to_tensors(seq)
+        torch.manual_seed(5)
+        s_lat = student.observe(b, prior_deter=True)
+        torch.manual_seed(5)
+        t_lat = teacher.observe(b, prior_deter=True)
+        dl = rpwd.distill_losses(s_lat, t_lat, b["mask"])
+        if same:
+            assert all(float(v) == 0.0 for v in dl.values()), dl
+        else:
+            assert all(float(v) > 0.0 for v in dl.values()), dl
+
+
+def test_no_gradient_reaches_the_teacher_and_terms_scale_with_weights():
+    seq, _ = _batch(smoke_cfg())
+    teacher, student = _teacher_and_student(same=False)
+    before = {k: v.clone() for k, v in teacher.state_dict().items()}
+    student.update(seq)
+    assert all(p.grad is None for p in teacher.parameters())
+    assert all(torch.equal(before[k], v) for k, v in teacher.state_dict().items())
+    b = student.to_tensors(seq)
+    totals = {}
+    for scale in (0.0, 1.0, 3.0):
+        for name in ("post_deter", "post_stoch", "prior_deter", "prior_stoch"):
+            setattr(student.cfg.distill, name, scale)
+        torch.manual_seed(9)
+        total, logs, *_ = student.student_loss(b)
+        totals[scale] = float(total)
+        terms = sum(v for k, v in logs.items() if k.startswith("distill/"))
+    assert totals[3.0] - totals[0.0] == pytest.approx(3 * (totals[1.0] - totals[0.0]), rel=1e-3)
+    assert totals[1.0] - totals[0.0] == pytest.approx(float(terms), rel=1e-3)
+
+
+def test_her_replay_yields_k_plus_one_sequences_per_draw():
+    cfg = smoke_cfg(method="sparse_her")
+    seq, _ = _batch(cfg, B=3, T=8)
+    out = rpwd.her_batch(seq, k=4, horizon=5, rng=np.random.default_rng(0), env_cfg=cfg.env, reward_scale=1.0)
+    assert out["reward"].shape == (15, 8)
+    for i in range(3):
+        assert np.array_equal(out["bev"][5 * i], seq["bev"][i]) and np.array_equal(out["reward"][5 * i], seq["reward"][i])
+        for j in range(1, 5):
+            row = {k: v[5 * i + j] for k, v in out.items()}
+            t_s = int(np.flatnonzero(row["reward"])[0])
+            assert row["is_terminal"][t_s] == 1 and np.all(row["mask"][t_s + 1:] == 0)
+            assert np.all(row["desired_goal"] == row["desired_goal"][0])
+
+
+def test_method_table_is_complete_and_matches_configs():
+    blocks = rpwd.read_blocks()
+    assert set(blocks["methods"]) == set(rpwd.METHODS)
+    assert set(rpwd.STUDENT_METHODS) == {"sparse", "sparse_her", "sparse_d", "sparse_d_her", "sparse_init", "sparse_pd"}
+    for name, row in rpwd.METHODS.items():
+        cfg = rpwd.load_config("smoke", "lane", name)
+        assert cfg.method_cfg == row
+        assert cfg.method_cfg.reward == ("dense" if name == "dense" else "sparse")
+
+
+# ----------------------------------------------------------------------------------------------------
+# Tier 1 (evaluation): metric arithmetic and the report
+# ----------------------------------------------------------------------------------------------------
+
+
+def _info(d=0.0, coll=False, inv=False, dist=1.0, success=False, **kw):
+    return dict(lateral_offset=d, collision=coll, lane_invasion=inv, distance=dist, success=success, **kw)
+
+
+def test_episode_metrics_and_aggregation():
+    a = [_info()] + [_info(d=0.5, dist=100.0), _info(d=-1.5, inv=True, dist=100.0), _info(d=1.0, coll=True, dist=300.0)]
+    b = [_info()] + [_info(d=0.0, dist=250.0), _info(d=0.0, dist=250.0, success=True)]
+    ma, mb = rpwd.episode_metrics(a), rpwd.episode_metrics(b)
+    assert ma["km"] == pytest.approx(0.5) and ma["collisions"] == 1 and ma["lane_invasions"] == 1
+    assert ma["off_centre"] == pytest.approx(1.0)  # mean |d| over the three steps, not the reset
+    agg = rpwd.aggregate([ma, mb])
+    assert agg["success"] == 50.0
+    assert agg["coll_per_km"] == pytest.approx(1 / 1.0)  # one collision over 1 km in total
+    assert agg["lane_inv_per_km"] == pytest.approx(1.0)
+    assert agg["off_centre"] == pytest.approx(0.5)  # mean of per-episode means
+
+
+def test_overtaken_versus_exceed():
+    passed = [_info(exceed=False, overtaken=False), _info(exceed=True, overtaken=False), _info(exceed=True, overtaken=False)]
+    full = [_info(exceed=False, overtaken=False), _info(exceed=True, overtaken=True), _info(exceed=True, overtaken=True)]
+    never = [_info(exceed=False, overtaken=False), _info(exceed=False, overtaken=False)]
+    agg = rpwd.aggregate([rpwd.episode_metrics(e) for e in (passed, full, never, never)])
+    assert agg["exceed"] == 50.0 and agg["overtaken"] == 25.0
+
+
+def _fake_run(root, task, method, seed, success_seen, success_unseen):
+    rd = root / task / method / f"seed{seed}"
+    rd.mkdir(parents=True)
+    block = lambda s: {"aggregate": {"episodes": 4, "success": s, "coll_per_km": s / 10, "lane_inv_per_km": 1.0,
+                                     "off_centre": 0.1, "km": 1.0}}
+    (rd / "eval.json").write_text(json.dumps({"task": task, "method": method, "seed": seed,
+                                              "splits": {"train": block(success_seen), "test": block(success_unseen)}}))
+    (rd / "metrics.jsonl").write_text("\n".join(json.dumps({"step": s, "eval/success": success_seen * s / 200})
+                                                for s in (100, 200)))
+
+
+def test_report_aggregates_across_seeds(tmp_path):
+    runs = tmp_path / "runs"
+    for seed, (a, b) in enumerate([(80.0, 40.0), (100.0, 60.0)]):
+        _fake_run(runs, "lane", "sparse_d", seed, a, b)
+    _fake_run(runs, "lane", "sparse", 0, 10.0, 0.0)
+    summary = rpwd.report(runs, tmp_path / "results")
+    node = summary["lane"]["sparse_d"]
+    assert node["seen"]["success"] == {"mean": 90.0, "std": 10.0} and node["unseen"]["success"]["mean"] == 50.0
+    assert node["seen"]["n_seeds"] == 2 and summary["lane"]["sparse"]["unseen"]["n_seeds"] == 1
+    md = (tmp_path / "results" / "tables.md").read_text()
+    assert "Table I" in md and "Table II" in md and "92.48" in md  # the paper's number beside the kit's
+    assert (tmp_path / "results" / "curves_lane.png").exists() and (tmp_path / "results" / "bars_lane.png").exists()
+    saved = json.loads((tmp_path / "results" / "summary.json").read_text())
+    assert saved["lane"]["sparse_d"]["unseen"]["success"]["std"] == 10.0
+
+
+# ----------------------------------------------------------------------------------------------------
+# Tier 3: end-to-end smoke runs of the training stages
+# ----------------------------------------------------------------------------------------------------
+
+
+def test_same_seed_same_first_losses(tmp_path):
+    rows = []
+    for name in ("a", "b"):
+        cfg = smoke_cfg(tmp_path / name, train__env_steps=200, train__log_every=200, train__eval_every=10_000)
+        rd = rpwd.train(cfg)
+        rows.append([json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()])
+    strip = lambda r: {k: v for k, v in r.items() if k != "wall_s"}
+    assert [strip(r) for r in rows[0]] == [strip(r) for r in rows[1]]
+    assert any("wm/image" in r for r in rows[0])
+
+
+@pytest.fixture(scope="module")
+def smoke_teacher(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out
+
+
+def test_teacher_smoke_leaves_a_self_describing_run(smoke_teacher):
+    rd = smoke_teacher / "lane" / "dense" / "seed0"
+    for f in ("config.yaml", "argv.json", "metrics.jsonl", "checkpoint.pt"):
+        assert (rd / f).exists(), f
+    rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all("step" in r for r in rows) and any("eval/success" in r for r in rows)
+    ck = torch.load(rd / "checkpoint.pt", map_location="cpu", weights_only=True)
+    assert ck["state"]["finished"] and ck["state"]["step"] == 300
+    r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(smoke_teacher))
+    assert r.returncode == 0 and "already finished" in r.stdout  # a finished run is not retrained
+
+
+@pytest.mark.parametrize("method", rpwd.STUDENT_METHODS)
+def test_every_student_method_runs(smoke_teacher, method):
+    r = cli("--stage", "student", "--method", method, "--preset", "smoke", "--out", str(smoke_teacher))
+    assert r.returncode == 0, r.stderr[-2000:]
+    rd = smoke_teacher / "lane" / method / "seed0"
+    rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
+    logged = set().union(*rows)
+    if rpwd.METHODS[method].distill:
+        assert {"distill/post_deter", "distill/post_stoch", "distill/prior_deter", "distill/prior_stoch"} <= logged
+    if rpwd.METHODS[method].policy_distill:
+        assert "distill/policy" in logged
+    assert not any(k.startswith("distill/") for k in logged) or method in ("sparse_d", "sparse_d_her", "sparse_pd")
+
+
+def test_overtake_teacher_and_student_smoke(tmp_path):
+    for args in (["--stage", "teacher"], ["--stage", "student", "--method", "sparse_d_her"]):
+        r = cli(*args, "--task", "overtake", "--preset", "smoke", "--out", str(tmp_path))
+        assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_resume_after_kill(tmp_path):
+    args = [sys.executable, str(ROOT / "rpwd.py"), "--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path),
+            "--set", "train.env_steps=2000", "train.ckpt_every=5"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+    ck = tmp_path / "lane" / "dense" / "seed0" / "checkpoint.pt"
+    import time
+    t0 = time.time()
+    while not ck.exists() and time.time() - t0 < 120:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    proc.kill()  # SIGKILL: no handler runs
+    proc.wait()
+    step = torch.load(ck, map_location="cpu", weights_only=True)["state"]["step"]
+    assert 0 < step < 2000
+    r = subprocess.run(args[:-2] + ["train.env_steps=400", "train.ckpt_every=5"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "resuming" in r.stdout
+    assert torch.load(ck, map_location="cpu", weights_only=True)["state"]["finished"]
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = rpwd.Agent.world_model_loss
+
+    def flaky(self, b, weights=None):
+        calls["n"] += 1
+        total, terms, lat, seq = real(self, b, weights)
+        return (total * float("nan") if calls["n"] > 25 else total), terms, lat, seq
+    monkeypatch.setattr(rpwd.Agent, "world_model_loss", flaky)
+    cfg = smoke_cfg(tmp_path, train__env_steps=400, train__ckpt_every=10)
+    with pytest.raises(rpwd.RpwdError, match="non-finite loss"):
+        rpwd.train(cfg)
+    ck = rpwd.load_checkpoint(rpwd.run_dir(cfg) / "checkpoint.pt")
+    assert ck["state"]["updates"] == 20 and not ck["state"]["finished"]
+
+
+def test_corrupt_and_mismatched_checkpoints_are_refused(smoke_teacher, tmp_path):
+    bad = tmp_path / "lane" / "dense" / "seed0"
+    bad.mkdir(parents=True)
+    (bad / "checkpoint.pt").write_bytes(b"not a checkpoint at all")
+    r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path))
+    assert r.returncode == 2 and "corrupt checkpoint" in r.stderr and "Traceback" not in r.stderr
+    assert (bad / "checkpoint.pt").read_bytes() == b"not a checkpoint at all"  # not overwritten
+    r = cli("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path))
+    assert r.returncode == 2 and "corrupt checkpoint" in r.stderr
+    teacher = smoke_teacher / "lane" / "dense" / "seed0" / "checkpoint.pt"
+    r = cli("--stage", "student", "--method", "sparse_d", "--task", "overtake", "--preset", "smoke",
+            "--out", str(tmp_path / "o"), "--teacher", str(teacher))
+    assert r.returncode == 2 and "task 'lane'" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = cli("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path / "o"),
+            "--teacher", str(teacher), "--set", "model.deter=48")
+    assert r.returncode == 2 and "deter 32 (teacher) vs 48 (student)" in r.stderr
+
+
+def test_distillation_without_a_teacher_names_the_command(tmp_path):
+    r = cli("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path))
+    assert r.returncode == 2 and "python rpwd.py --stage teacher --task lane --preset smoke --seed 0" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_cli_rejects_unknown_keys_and_types(tmp_path):
+    for sets, needle in ((["train.nope=1"], "train.nope"), (["train.batch_size=big"], "wants int"),
+                         (["method_cfg.reward=shaped"], "dense, sparse")):
+        r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path), "--set", *sets)
+        assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr
+
+
+def test_eval_stage_and_video(smoke_teacher):
+    rd = smoke_teacher / "lane" / "dense" / "seed0"
+    r = cli("--stage", "eval", "--run", str(rd), "--episodes", "2", "--video")
+    assert r.returncode == 0, r.stderr[-2000:]
+    ev = json.loads((rd / "eval.json").read_text())
+    assert set(ev["splits"]) == {"train", "test"}
+    for block in ev["splits"].values():
+        assert {"success", "coll_per_km", "lane_inv_per_km", "off_centre"} <= set(block["aggregate"])
+        assert block["routes"]
+    assert list(rd.glob("video_*.mp4"))
+
+
+def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
+    monkeypatch.setattr(rpwd, "MATRIX_METHODS", ("sparse",))
+    monkeypatch.setattr(rpwd, "ABLATIONS", ())
+    sets = ["train.env_steps=160", "train.prefill=100", "train.eval_every=1000", "train.eval_episodes=1"]
+    rpwd.matrix("smoke", seeds=[0], tasks=["lane"], out=str(tmp_path / "runs"), results=str(tmp_path / "res"), overrides=sets)
+    cks = sorted((tmp_path / "runs").glob("*/*/seed0/checkpoint.pt"))
+    assert [p.parent.parent.name for p in cks] == ["dense", "sparse"]
+    mtimes = [p.stat().st_mtime for p in cks]
+    summary = rpwd.matrix("smoke", seeds=[0], tasks=["lane"], out=str(tmp_path / "runs"), results=str(tmp_path / "res"),
+                          overrides=sets)
+    assert [p.stat().st_mtime for p in cks] == mtimes  # nothing retrained
+    assert set(summary["lane"]) == {"dense", "sparse"}
+
+
+def test_notebook_runs_top_to_bottom(tmp_path, monkeypatch):
+    import nbformat
+    from nbclient import NotebookClient
+    monkeypatch.setenv("RPWD_SMOKE", "1")
+    monkeypatch.setenv("RPWD_OUT", str(tmp_path))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = nbformat.read(ROOT / "tutorial.ipynb", as_version=4)
+    assert (ROOT / "tutorial.ipynb").stat().st_size < 2_000_000
+    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")  # committed without outputs
+    NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+    images = sum(1 for c in nb.cells if c.cell_type == "code" for o in c.outputs if "image/png" in o.get("data", {}))
+    assert images >= 5
