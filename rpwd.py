@@ -1031,15 +1031,15 @@ class Replay:
         self.rng.bit_generator.state = sd["rng"]
 
 
-def her_batch(seq: dict, k: int, horizon: int | None, rng, env_cfg: EnvConfig, reward_scale: float) -> dict:
-    """(B, T) batch -> (B * (k + 1), T): every sequence followed by its k relabelled copies."""
+def her_batch(seq: dict, k: int, horizon: int | None, rng, env_cfg: EnvConfig) -> dict:
+    """(B, T) batch -> (B * (k + 1), T): every sequence followed by its k relabelled copies. Rewards stay
+    in env units, like the replay's (the loss applies train.reward_scale)."""
     rows = []
     for b in range(len(seq["reward"])):
         one = {key: v[b] for key, v in seq.items()}
         one["is_terminal"] = one["is_terminal"].astype(np.float32)
         rows += her_relabel(one, k=k, horizon=horizon, rng=rng, success_radius=env_cfg.success_radius,
-                            success_reward=env_cfg.success_reward * reward_scale,
-                            collision_penalty=env_cfg.collision_penalty * reward_scale)
+                            success_reward=env_cfg.success_reward, collision_penalty=env_cfg.collision_penalty)
     return {key: np.stack([np.asarray(r[key]) for r in rows]) for key in seq}
 
 
@@ -1328,18 +1328,23 @@ class Agent(nn.Module):
         self.slow_critic.load_state_dict(self.critic.state_dict())
         for p in self.slow_critic.parameters():
             p.requires_grad_(False)
-        self.twohot = TwoHot(m.bins)
+        self.register_buffer("retnorm", torch.zeros(2))  # EMA of the 5th and 95th return percentiles
+        self.device = torch.device(cfg.device)
+        self.to(self.device)
+        for conv in (self.wm.encoder, self.wm.decoder):  # oneDNN's fast conv layout
+            conv.to(memory_format=torch.channels_last)
+        self.twohot = TwoHot(m.bins, device=self.device)
         self.opt_wm = torch.optim.Adam(self.wm.parameters(), lr=tr.wm_lr, eps=tr.wm_eps)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=tr.ac_lr, eps=tr.ac_eps)
         self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=tr.ac_lr, eps=tr.ac_eps)
-        self.register_buffer("retnorm", torch.zeros(2))  # EMA of the 5th and 95th return percentiles
-        self.teacher: Agent | None = None
-        for conv in (self.wm.encoder, self.wm.decoder):  # oneDNN's fast conv layout
-            conv.to(memory_format=torch.channels_last)
+        self.__dict__["teacher"] = None  # a plain attribute: the teacher is never part of our state_dict
+
+    def attach_teacher(self, teacher: "Agent | None") -> None:
+        """Frozen teacher for distillation; kept out of this module's parameters and checkpoints."""
+        self.__dict__["teacher"] = teacher
 
     def _autocast(self):
-        dev = next(self.parameters()).device.type
-        return torch.autocast(dev, dtype=torch.bfloat16, enabled=self.cfg.train.bf16)
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.train.bf16)
 
     def encode(self, img: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
         """image_input (N, 3, H, W) and (N, 4) -> embedding (N, E), float32."""
@@ -1355,12 +1360,12 @@ class Agent(nn.Module):
     @torch.no_grad()
     def policy_step(self, obs: dict, state, greedy: bool = False):
         """One env step of filtering + acting. state = (deter, stoch, prev one-hot action) or None."""
-        bev = torch.as_tensor(obs["bev"]).unsqueeze(0)
-        vec = torch.as_tensor(np.concatenate([obs["flags"], obs["goal"]])).unsqueeze(0)
+        bev = torch.as_tensor(obs["bev"], device=self.device).unsqueeze(0)
+        vec = torch.as_tensor(np.concatenate([obs["flags"], obs["goal"]]), device=self.device).unsqueeze(0)
         embed = self.encode(image_input(bev), vec)
         if state is None:
             deter, stoch = self.wm.rssm.initial(1)
-            prev = torch.zeros(1, 10)
+            prev = torch.zeros(1, 10, device=self.device)
         else:
             deter, stoch, prev = state
         deter, _ = self.wm.rssm.img_step(deter, stoch, prev)
@@ -1368,12 +1373,11 @@ class Agent(nn.Module):
         stoch = self.wm.rssm.sample(post)
         logits = self.actor(feat_of(deter, stoch))
         a = int(logits.argmax(-1)) if greedy else int(sample_index(logits.exp()))
-        return a, (deter, stoch, F.one_hot(torch.tensor([a]), 10).float())
+        return a, (deter, stoch, F.one_hot(torch.tensor([a], device=self.device), 10).float())
 
     # ---- learning -----------------------------------------------------------------------------------
     def to_tensors(self, seq: dict) -> dict:
-        dev = next(self.parameters()).device
-        return {k: torch.as_tensor(np.asarray(v)).to(dev) for k, v in seq.items()}
+        return {k: torch.as_tensor(np.asarray(v)).to(self.device) for k, v in seq.items()}
 
     def observe(self, b: dict, prior_deter: bool = False, img: torch.Tensor | None = None) -> dict:
         """Posterior/prior latents of a (B, T) batch; img is image_input of b["bev"] if already made."""
@@ -1464,26 +1468,29 @@ class Agent(nn.Module):
                                          "entropy": ent.mean().detach(), "imag_return": ret.mean().detach(),
                                          "imag_reward": reward.mean().detach(), "return_scale": scale}
 
-    def update(self, seq: dict, weights: np.ndarray | None = None, where: str = "") -> tuple[dict, np.ndarray]:
-        """One update of world model, actor and critic on a (B, T) batch; weights (B,) are importance
-        weights of prioritised replay. Returns the logged scalars and each sequence's model loss."""
-        tr, mc = self.cfg.train, self.cfg.method_cfg
-        b = self.to_tensors(seq)
-        w = None if weights is None else torch.as_tensor(weights)
+    def wm_step(self, b: dict, weights: torch.Tensor | None = None, where: str = ""):
+        """One optimiser step of the (student) world-model loss. Returns (logs, latents, seq loss, teacher latents)."""
         with self._autocast():
-            wm_loss, logs, lat, seq_loss, t_lat = self.student_loss(b, w)
+            wm_loss, logs, lat, seq_loss, t_lat = self.student_loss(b, weights)
         check_finite({"world_model": wm_loss}, where)
         self.opt_wm.zero_grad(set_to_none=True)
         wm_loss.backward()
-        logs["wm/grad_norm"] = nn.utils.clip_grad_norm_(self.wm.parameters(), tr.wm_clip)
+        logs["wm/grad_norm"] = nn.utils.clip_grad_norm_(self.wm.parameters(), self.cfg.train.wm_clip)
         self.opt_wm.step()
+        return logs, lat, seq_loss, t_lat
+
+    def ac_step(self, lat: dict, b: dict, t_lat: dict | None = None, where: str = "") -> dict:
+        """One optimiser step of actor and critic in imagination, then the slow-critic EMA. For sparse_pd the
+        actor also gets + KL(teacher actor || student actor) on the replay's posterior states."""
+        tr = self.cfg.train
         with self._autocast():
-            actor_loss, critic_loss, ac_logs = self.actor_critic_loss(lat, b)
-        if self.teacher is not None and mc.policy_distill:
-            feat_s = feat_of(lat["deter"], lat["stoch"]).detach()
+            actor_loss, critic_loss, logs = self.actor_critic_loss(lat, b)
+        logs = {f"ac/{k}": v for k, v in logs.items()}
+        if t_lat is not None and self.cfg.method_cfg.policy_distill:
             with torch.no_grad():
                 t_logp = self.teacher.actor(feat_of(t_lat["deter"], t_lat["stoch"]))
-            pd = ((t_logp.exp() * (t_logp - self.actor(feat_s))).sum(-1) * b["mask"]).sum() / b["mask"].sum()
+            s_logp = self.actor(feat_of(lat["deter"], lat["stoch"]).detach())
+            pd = ((t_logp.exp() * (t_logp - s_logp)).sum(-1) * b["mask"]).sum() / b["mask"].sum()
             actor_loss = actor_loss + self.cfg.distill.policy * pd
             logs["distill/policy"] = pd.detach()
         check_finite({"actor": actor_loss, "critic": critic_loss}, where)
@@ -1497,7 +1504,15 @@ class Agent(nn.Module):
         with torch.no_grad():
             for s, p in zip(self.slow_critic.parameters(), self.critic.parameters()):
                 s.lerp_(p, tr.slow_rate)
-        logs.update({f"ac/{k}": v for k, v in ac_logs.items()})
+        return logs
+
+    def update(self, seq: dict, weights: np.ndarray | None = None, where: str = "") -> tuple[dict, np.ndarray]:
+        """One update of world model, actor and critic on a (B, T) batch; weights (B,) are importance
+        weights of prioritised replay. Returns the logged scalars and each sequence's model loss."""
+        b = self.to_tensors(seq)
+        w = None if weights is None else torch.as_tensor(weights, device=self.device)
+        logs, lat, seq_loss, t_lat = self.wm_step(b, w, where)
+        logs.update(self.ac_step(lat, b, t_lat, where))
         return {k: float(v) for k, v in logs.items()}, seq_loss.cpu().numpy()
 
 
@@ -1561,6 +1576,7 @@ def load_teacher(cfg: Config) -> Agent:
                         f"python rpwd.py --stage teacher --task {cfg.task} --preset {cfg.preset} --seed {cfg.seed}")
     ck = load_checkpoint(path)
     tcfg = config_from_checkpoint(ck)
+    tcfg.device = cfg.device  # the teacher runs where the student runs
     if tcfg.task != cfg.task:
         raise RpwdError(f"teacher {path} was trained on task {tcfg.task!r}, not {cfg.task!r}")
     if tcfg.method != "dense":
@@ -1657,6 +1673,8 @@ def policy_episodes(agent: Agent, cfg: Config, split: str, episodes: int | None,
 def train(cfg: Config, argv: list[str] | None = None) -> Path:
     """Train cfg.method on cfg.task; resumes from the run directory's checkpoint. Returns the run dir."""
     tr, mc = cfg.train, cfg.method_cfg
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise RpwdError(f"device {cfg.device!r} asked for, but torch sees no CUDA device; use --device cpu")
     rd = run_dir(cfg)
     rd.mkdir(parents=True, exist_ok=True)
     ckpt_path = rd / "checkpoint.pt"
@@ -1700,7 +1718,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         if teacher is not None and mc.init_from_teacher:  # ablation: start from the teacher's world model,
             sd = {k: v for k, v in teacher.wm.state_dict().items() if not k.startswith("reward.")}
             agent.wm.load_state_dict(sd, strict=False)  # except the reward head (dense vs sparse)
-    agent.teacher = teacher if (mc.distill or mc.policy_distill) else None
+    agent.attach_teacher(teacher if (mc.distill or mc.policy_distill) else None)
 
     def checkpoint() -> None:
         save_checkpoint(ckpt_path, {
@@ -1748,7 +1766,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             while st["credit"] >= 1.0:
                 seq, starts, weights = replay.sample(base_batch, tr.seq_len)
                 if mc.her:
-                    seq = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env, tr.reward_scale)
+                    seq = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env)
                     weights = np.repeat(weights, k_plus_1)
                 logs, seq_loss = agent.update(seq, weights if tr.prioritized else None,
                                               where=f"update {st['updates'] + 1} of {ckpt_path.parent}")
@@ -1820,6 +1838,7 @@ PAPER = {
 def load_agent(run: str | Path) -> tuple[Agent, Config, dict]:
     ck = load_checkpoint(resolve(run) / "checkpoint.pt")
     cfg = config_from_checkpoint(ck)
+    cfg.device = cfg.device if torch.cuda.is_available() else "cpu"  # a GPU run evaluates on a CPU too
     agent = Agent(cfg)
     agent.load_state_dict(ck["agent"])
     agent.eval()
@@ -1894,6 +1913,31 @@ def open_loop(agent: Agent, episode: dict, context: int = 5, horizon: int = 15) 
     return {"real": seq["bev"][0].transpose(0, 2, 3, 1), "recon": to_u8(img), "context": context}
 
 
+def plot_run(run_dir: str | Path) -> Path:
+    """run_dir/curves.png: eval success and episode return against env steps and wall clock."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rd = resolve(run_dir)
+    rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines() if l]
+    ev = [r for r in rows if "eval/success" in r]
+    tr = [r for r in rows if "train/return" in r]
+    fig, axes = plt.subplots(2, 2, figsize=(9, 5.5))
+    for col, x in enumerate(("step", "wall_s")):
+        axes[0, col].plot([r[x] / (60 if x == "wall_s" else 1) for r in ev], [r["eval/success"] for r in ev], marker="o")
+        axes[0, col].set(ylabel="eval success, seen routes [%]", ylim=(-5, 105))
+        axes[1, col].plot([r[x] / (60 if x == "wall_s" else 1) for r in tr], [r["train/return"] for r in tr], label="train (last 20 ep.)")
+        axes[1, col].plot([r[x] / (60 if x == "wall_s" else 1) for r in ev], [r["eval/return"] for r in ev], marker="o", label="eval")
+        axes[1, col].set(ylabel="episode return", xlabel="env steps" if x == "step" else "wall clock [min]")
+    axes[1, 0].legend(fontsize=7)
+    cfg = yaml.safe_load((rd / "config.yaml").read_text())
+    fig.suptitle(f"{cfg['method']} on {cfg['task']} ({cfg['preset']} preset, seed {cfg['seed']})")
+    fig.tight_layout()
+    fig.savefig(rd / "curves.png", dpi=110)
+    plt.close(fig)
+    return rd / "curves.png"
+
+
 def mean_std(xs) -> dict:
     xs = [float(x) for x in xs]
     return {"mean": float(np.mean(xs)), "std": float(np.std(xs))}
@@ -1927,7 +1971,7 @@ def _cell(d: dict | None, key: str, digits: int) -> str:
 
 def markdown_tables(summary: dict) -> str:
     """Tables I-IV of the paper with the kit's numbers, each cell 'kit | paper'."""
-    digits = {"success": 1, "overtaken": 1, "exceed": 1, "coll_per_km": 2, "lane_inv_per_km": 1, "off_centre": 3}
+    digits = {"success": 2, "overtaken": 2, "exceed": 2, "coll_per_km": 2, "lane_inv_per_km": 2, "off_centre": 3}  # the paper's
     out = []
     layouts = [("lane", "I", "Lane following, unseen routes", [("unseen", m) for m in LANE_METRICS]),
                ("lane", "II", "Lane following, seen vs unseen routes", [(s, m) for m in LANE_METRICS for s in ("seen", "unseen")]),
@@ -2106,12 +2150,7 @@ def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None
     b = agent.to_tensors(seq)
 
     def wm_update():
-        with agent._autocast():
-            loss, _, lat, _ = agent.world_model_loss(b)
-        agent.opt_wm.zero_grad()
-        loss.backward()
-        agent.opt_wm.step()
-        return lat
+        return agent.wm_step(b)[1]
 
     lat = {k: v.detach() for k, v in wm_update().items()}
     n_start = lat["deter"].shape[0] * lat["deter"].shape[1]
@@ -2121,13 +2160,7 @@ def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None
             agent.imagine(lat["deter"].flatten(0, 1), lat["stoch"].flatten(0, 1))
 
     def ac_update():
-        with agent._autocast():
-            a, c, _ = agent.actor_critic_loss(lat, b)
-        agent.opt_actor.zero_grad()
-        agent.opt_critic.zero_grad()
-        (a + c).backward()
-        agent.opt_actor.step()
-        agent.opt_critic.step()
+        agent.ac_step(lat, b)
 
     t_wm, t_im, t_ac = (_median_time(f, repeats) for f in (wm_update, imagine, ac_update))
     t_full = _median_time(lambda: agent.update(seq), repeats)
@@ -2248,7 +2281,7 @@ def main(argv=None) -> int:
                 print(f"{sp}: " + ", ".join(f"{k} {agg[k]:.3g}" for k in OVERTAKE_METRICS if k in agg))
             if args.video:
                 print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
-            print(f"wrote {resolve(args.run) / 'eval.json'}")
+            print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")
         elif args.stage == "report":
             out = args.out or "results"
             report(args.runs, out)

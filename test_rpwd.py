@@ -511,12 +511,7 @@ def test_actor_learns_a_toy_imagined_reward():
     feat = rpwd.feat_of(lat["deter"], lat["stoch"]).flatten(0, 1)
     p0 = agent.actor(feat).exp()[:, 9].mean().item()
     for _ in range(150):
-        actor_loss, critic_loss, _ = agent.actor_critic_loss(lat, b)
-        agent.opt_actor.zero_grad()
-        agent.opt_critic.zero_grad()
-        (actor_loss + critic_loss).backward()
-        agent.opt_actor.step()
-        agent.opt_critic.step()
+        agent.ac_step(lat, b)
     p1 = agent.actor(feat).exp()[:, 9].mean().item()
     assert p0 < 0.2 and p1 > 0.6
 
@@ -531,10 +526,11 @@ def test_replay_respects_capacity_priorities_and_seed():
     pr = rpwd.Replay(50, (3, 4, 4), 0, prioritized=True, alpha=1.0, beta=0.7)
     for i in range(50):
         pr.add({"reward": 0.0, "is_first": i == 0})
-    pr.update_priorities(np.arange(43), np.full(43, 1e-6))
-    pr.update_priorities(np.array([7]), np.array([1e3]))
-    _, starts, w = pr.sample(64, 8)
-    assert (starts == 7).mean() > 0.9 and w.max() == 1.0 and w.min() < 1.0
+    pr.update_priorities(np.arange(43), np.ones(43))
+    pr.update_priorities(np.array([7]), np.array([100.0]))  # 100 / 142 of the mass with alpha = 1
+    _, starts, w = pr.sample(256, 8)
+    assert 0.6 < (starts == 7).mean() < 0.8
+    assert w.max() == 1.0 and np.allclose(w[starts != 7], 1.0) and np.allclose(w[starts == 7], (1 / 100) ** 0.7)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -553,7 +549,7 @@ def _teacher_and_student(method="sparse_d", same=True):
     teacher.eval()
     for p in teacher.parameters():
         p.requires_grad_(False)
-    student.teacher = teacher
+    student.attach_teacher(teacher)
     return teacher, student
 
 
@@ -596,7 +592,7 @@ def test_no_gradient_reaches_the_teacher_and_terms_scale_with_weights():
 def test_her_replay_yields_k_plus_one_sequences_per_draw():
     cfg = smoke_cfg(method="sparse_her")
     seq, _ = _batch(cfg, B=3, T=8)
-    out = rpwd.her_batch(seq, k=4, horizon=5, rng=np.random.default_rng(0), env_cfg=cfg.env, reward_scale=1.0)
+    out = rpwd.her_batch(seq, k=4, horizon=5, rng=np.random.default_rng(0), env_cfg=cfg.env)
     assert out["reward"].shape == (15, 8)
     for i in range(3):
         assert np.array_equal(out["bev"][5 * i], seq["bev"][i]) and np.array_equal(out["reward"][5 * i], seq["reward"][i])
@@ -828,7 +824,6 @@ def test_notebook_runs_top_to_bottom(tmp_path, monkeypatch):
     from nbclient import NotebookClient
     monkeypatch.setenv("RPWD_SMOKE", "1")
     monkeypatch.setenv("RPWD_OUT", str(tmp_path))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(ROOT / "tutorial.ipynb", as_version=4)
     assert (ROOT / "tutorial.ipynb").stat().st_size < 2_000_000
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")  # committed without outputs
