@@ -1922,7 +1922,8 @@ def plot_run(run_dir: str | Path) -> Path:
     rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines() if l]
     ev = [r for r in rows if "eval/success" in r]
     tr = [r for r in rows if "train/return" in r]
-    fig, axes = plt.subplots(2, 2, figsize=(9, 5.5))
+    dist = [r for r in rows if "distill/post_deter" in r]
+    fig, axes = plt.subplots(3 if dist else 2, 2, figsize=(9, 8 if dist else 5.5))
     for col, x in enumerate(("step", "wall_s")):
         axes[0, col].plot([r[x] / (60 if x == "wall_s" else 1) for r in ev], [r["eval/success"] for r in ev], marker="o")
         axes[0, col].set(ylabel="eval success, seen routes [%]", ylim=(-5, 105))
@@ -1930,6 +1931,12 @@ def plot_run(run_dir: str | Path) -> Path:
         axes[1, col].plot([r[x] / (60 if x == "wall_s" else 1) for r in ev], [r["eval/return"] for r in ev], marker="o", label="eval")
         axes[1, col].set(ylabel="episode return", xlabel="env steps" if x == "step" else "wall clock [min]")
     axes[1, 0].legend(fontsize=7)
+    if dist:  # the student's latent-alignment terms
+        for col, x in enumerate(("step", "wall_s")):
+            for k in ("post_deter", "post_stoch", "prior_deter", "prior_stoch"):
+                axes[2, col].plot([r[x] / (60 if x == "wall_s" else 1) for r in dist], [r["distill/" + k] for r in dist], label=k)
+            axes[2, col].set(yscale="log", ylabel="distillation term", xlabel="env steps" if x == "step" else "wall clock [min]")
+        axes[2, 0].legend(fontsize=7)
     cfg = yaml.safe_load((rd / "config.yaml").read_text())
     fig.suptitle(f"{cfg['method']} on {cfg['task']} ({cfg['preset']} preset, seed {cfg['seed']})")
     fig.tight_layout()
