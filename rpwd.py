@@ -982,6 +982,13 @@ class Replay:
         self.pos = (self.pos + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def add_step(self, obs: dict, info: dict, action: int = 0, reward: float = 0.0, first: bool = False,
+                 terminal: bool = False) -> None:
+        """Store obs_t with the action that led to it and the reward received on arriving."""
+        self.add({"bev": obs["bev"], "flags": obs["flags"], "goal": obs["goal"], "action": action, "reward": reward,
+                  "is_first": first, "is_terminal": terminal, "achieved_goal": info["achieved_goal"],
+                  "desired_goal": info["desired_goal"], "heading": info["heading"]})
+
     def _valid_starts(self, T: int) -> np.ndarray:
         """Starts whose T steps are all written and do not run across the write head."""
         if self.size < self.capacity:
@@ -1129,6 +1136,11 @@ class Encoder(nn.Module):
     def forward(self, img: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
         """img: (N, 3, H, W) float in [-0.5, 0.5] (see image_input); vec: (N, 4) raw flags and goal."""
         return torch.cat([self.cnn(img), self.vec(symlog(vec))], -1)
+
+
+def image_output(img: torch.Tensor) -> np.ndarray:
+    """Decoder output (N, 3, H, W) in [-0.5, 0.5] -> (N, H, W, 3) uint8 frames; the inverse of image_input."""
+    return ((img.clamp(-0.5, 0.5) + 0.5) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
 
 
 def image_input(bev: torch.Tensor) -> torch.Tensor:
@@ -1744,9 +1756,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         if obs is None:
             obs, info = env.reset(seed=cfg.seed * 100_003 + st["episodes"])
             pstate, ep_ret = None, 0.0
-            replay.add({"bev": obs["bev"], "flags": obs["flags"], "goal": obs["goal"], "action": 0, "reward": 0.0,
-                        "is_first": True, "is_terminal": False, "achieved_goal": info["achieved_goal"],
-                        "desired_goal": info["desired_goal"], "heading": info["heading"]})
+            replay.add_step(obs, info, first=True)
         if st["step"] < tr.prefill:
             a = int(rng.integers(10))
         else:
@@ -1754,9 +1764,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         obs, r, term, trunc, info = env.step(a)
         st["step"] += 1
         ep_ret += r
-        replay.add({"bev": obs["bev"], "flags": obs["flags"], "goal": obs["goal"], "action": a, "reward": r,
-                    "is_first": False, "is_terminal": term, "achieved_goal": info["achieved_goal"],
-                    "desired_goal": info["desired_goal"], "heading": info["heading"]})
+        replay.add_step(obs, info, a, r, terminal=term)
         if term or trunc:
             st["episodes"] += 1
             recent = (recent + [(ep_ret, float(info["success"]))])[-20:]
@@ -1876,7 +1884,7 @@ def write_video(run_dir: str | Path, split: str = "train", route: int = 0, seed:
         a, state = agent.policy_step(obs, state, greedy=True)
         with torch.no_grad():
             recon, _ = agent.decode(feat_of(state[0], state[1]))
-        rec = ((recon[0].clamp(-0.5, 0.5) + 0.5) * 255).round().to(torch.uint8).permute(1, 2, 0).numpy()
+        rec = image_output(recon)[0]
         frames.append(np.concatenate([obs["bev"].transpose(1, 2, 0), np.full((rec.shape[0], 2, 3), 255, np.uint8), rec], 1))
         obs, _, term, trunc, info = env.step(a)
         done = term or trunc
@@ -1909,8 +1917,7 @@ def open_loop(agent: Agent, episode: dict, context: int = 5, horizon: int = 15) 
         stoch = agent.wm.rssm.sample(prior)
         feats.append(feat_of(deter, stoch))
     img, _ = agent.decode(torch.cat(feats))
-    to_u8 = lambda x: ((x.clamp(-0.5, 0.5) + 0.5) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
-    return {"real": seq["bev"][0].transpose(0, 2, 3, 1), "recon": to_u8(img), "context": context}
+    return {"real": seq["bev"][0].transpose(0, 2, 3, 1), "recon": image_output(img), "context": context}
 
 
 def plot_run(run_dir: str | Path) -> Path:
@@ -2142,17 +2149,17 @@ def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None
     replay = Replay(tr.replay_capacity, env.observation_space["bev"].shape, 0)
     obs, info = env.reset(seed=0)
     rng = np.random.default_rng(0)
-    frames = []
-    for i in range(min(tr.replay_capacity, 2000)):  # real frames, then repeated to fill the ring
+    n = min(tr.replay_capacity, 2000)
+    for i in range(n):  # real frames, then repeated to fill (and touch) the whole ring
         a = int(rng.integers(10)) if i % 3 else 7
         obs, r, term, trunc, info = env.step(a)
-        frames.append({"bev": obs["bev"], "flags": obs["flags"], "goal": obs["goal"], "action": a, "reward": r,
-                       "is_first": False, "is_terminal": term, "achieved_goal": info["achieved_goal"],
-                       "desired_goal": info["desired_goal"], "heading": info["heading"]})
+        replay.add_step(obs, info, a, r, terminal=term)
         if term or trunc:
             obs, info = env.reset()
-    for i in range(tr.replay_capacity):
-        replay.add(frames[i % len(frames)])
+    for v in (*replay.data.values(), replay.priority):
+        for s in range(n, tr.replay_capacity, n):
+            v[s:s + n] = v[:min(n, tr.replay_capacity - s)]
+    replay.size, replay.pos = tr.replay_capacity, 0
     seq, _, _ = replay.sample(tr.batch_size, tr.seq_len)
     b = agent.to_tensors(seq)
 

@@ -454,9 +454,7 @@ def _batch(cfg, B=4, T=8, seed=0):
     for i in range(300):
         a = int(rng.choice([6, 7, 8, 2]))
         obs, r, term, trunc, info = env.step(a)
-        replay.add({"bev": obs["bev"], "flags": obs["flags"], "goal": obs["goal"], "action": a, "reward": r,
-                    "is_first": first, "is_terminal": term, "achieved_goal": info["achieved_goal"],
-                    "desired_goal": info["desired_goal"], "heading": info["heading"]})
+        replay.add_step(obs, info, a, r, first=first, terminal=term)
         first = False
         if term or trunc:
             obs, info = env.reset()
