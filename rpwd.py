@@ -113,6 +113,9 @@ class EnvConfig:
     ot_collision: float = 500.0  # paper; the authors' code used 50
     ot_stay: float = 0.3  # +-c / (0.5 + |dy|) lane-discipline shaping
     ot_early_dist: float = 10.0  # lane changes with the lead further ahead than this are early
+    # -c * |dy| from the spawn lane once past the passing window: the authors' base reward follows waypoints
+    # of the spawn lane, so it pulls the ego back after the pass; without it the teacher stayed left
+    ot_centre: float = 0.5
     ot_exceed: float = 200.0
     ot_overtake: float = 200.0
     ot_overtake_ahead: float = 8.0  # m ahead of the lead ...
@@ -619,16 +622,19 @@ def overtake_dense_terms(st: dict, cfg: EnvConfig) -> dict:
     v = cfg.ot_speed_target
     dy = abs(st["spawn_offset"])
     in_lane = dy < cfg.lane_width / 2
-    if st["exceed_once"] or st["lead_gap"] > cfg.ot_early_dist:  # before the pass and after it: keep the lane
-        stay = cfg.ot_stay / (0.5 + dy) if in_lane else -cfg.ot_stay
-    else:  # beside the lead: free to change lanes
-        stay = 0.0
+    # passing window: from ot_early_dist behind the lead to ot_overtake_ahead past it (authors' window)
+    gap = st["lead_gap"]
+    passing = -cfg.ot_overtake_ahead < gap < cfg.ot_early_dist and not st["overtaken"]
+    stay = 0.0 if passing else (cfg.ot_stay / (0.5 + dy) if in_lane else -cfg.ot_stay)  # beside the lead: free
+    # past the window: a pull back into the spawn lane proportional to the offset
+    centre = -cfg.ot_centre * min(dy, cfg.lane_width) if gap <= -cfg.ot_overtake_ahead or st["overtaken"] else 0.0
     return {
         "progress": cfg.ot_progress * st["ds"],
         "speed": (v - abs(st["v_par"] - v) - 2 * abs(st["v_perp"])) * cfg.ot_speed_scale,
         **low_speed_terms(st["speed"], st["stalled_s"], cfg),
         "collision": -cfg.ot_collision * st["collision"],
         "lane_discipline": stay,
+        "lane_centre": centre,
         "exceed": cfg.ot_exceed * st["exceed_new"],
         "overtake": cfg.ot_overtake * st["overtaken_new"],
     }
@@ -779,7 +785,7 @@ class DrivingEnv(gym.Env):
                          and st["lead_gap"] <= -cfg.ot_overtake_ahead and abs(y) <= cfg.ot_overtake_centre)
         self.overtaken |= overtaken_new
         st.update(exceed=self.exceeded, overtaken=self.overtaken, exceed_new=exceed_new,
-                  overtaken_new=overtaken_new, exceed_once=self.exceeded)
+                  overtaken_new=overtaken_new)
         # termination (paper Sec. term-criteria)
         near_goal = np.linalg.norm(self.ego.position - self.goal_xy) < cfg.success_radius
         success = near_goal and not collision and (route.lead is None or self.overtaken)
@@ -1535,6 +1541,12 @@ class Agent(nn.Module):
 CKPT_FORMAT = 1
 RESUME_FREE_KEYS = {"out", "device", "teacher", "train.threads", "train.env_steps", "train.eval_every",
                     "train.eval_episodes", "train.log_every", "train.ckpt_every"}
+# one task's reward knobs never touch the other task's runs, so resuming ignores them (and knobs added later)
+OTHER_TASK_KEYS = {
+    "lane": {f"env.{f.name}" for f in dataclasses.fields(EnvConfig) if f.name.startswith(("ot_", "lead_"))},
+    "overtake": {f"env.{f.name}" for f in dataclasses.fields(EnvConfig)
+                 if f.name.startswith("lane_") and f.name != "lane_width"},
+}
 
 
 def flatten(d: dict, prefix: str = "") -> dict:
@@ -1697,13 +1709,13 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     agent = Agent(cfg)
     env = make_env(cfg.task, "train", mc.reward, **dataclasses.asdict(cfg.env))
     replay = Replay(tr.replay_capacity, env.observation_space["bev"].shape, cfg.seed, tr.prioritized, tr.alpha, tr.beta)
-    rng = np.random.default_rng(cfg.seed)
+    rng, her_rng = np.random.default_rng(cfg.seed), np.random.default_rng(cfg.seed + 7)  # actions, HER goals
     st = {"step": 0, "updates": 0, "episodes": 0, "credit": 0.0, "wall": 0.0, "finished": False}
     cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
     if ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
         old, new = flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg))
-        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUME_FREE_KEYS)
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task])
         if diff:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
                             f"use another --out or remove the run directory")
@@ -1717,6 +1729,8 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             getattr(agent, name).load_state_dict(ck[name])
         replay.load_state_dict(ck["replay"])
         rng.bit_generator.state = ck["rng"]["numpy"]
+        if "her" in ck["rng"]:  # (checkpoints from before it was saved resume with a fresh HER stream)
+            her_rng.bit_generator.state = ck["rng"]["her"]
         torch.set_rng_state(ck["rng"]["torch"])
         mpath = rd / "metrics.jsonl"  # rows logged after the checkpoint are redone from here
         kept = [l for l in mpath.read_text().splitlines() if l and json.loads(l)["step"] <= st["step"]] if mpath.exists() else []
@@ -1737,7 +1751,8 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             "format": CKPT_FORMAT, "config": cfg_yaml, "state": dict(st), "latent": latent_shapes(cfg),
             "agent": agent.state_dict(), "opt_wm": agent.opt_wm.state_dict(),
             "opt_actor": agent.opt_actor.state_dict(), "opt_critic": agent.opt_critic.state_dict(),
-            "replay": replay.state_dict(), "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}})
+            "replay": replay.state_dict(), "rng": {"numpy": rng.bit_generator.state, "her": her_rng.bit_generator.state,
+                                        "torch": torch.get_rng_state()}})
 
     def log(row: dict) -> None:
         with open(rd / "metrics.jsonl", "a") as f:
@@ -1746,7 +1761,6 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     k_plus_1 = cfg.her.k + 1 if mc.her else 1
     base_batch = max(1, tr.batch_size // k_plus_1)  # HER copies count toward the batch: same compute
     per_update = base_batch * k_plus_1 * tr.seq_len
-    her_rng = np.random.default_rng(cfg.seed + 7)
     prog = Progress(label, tr.env_steps, st["step"])
     u0, t_start, wall0 = st["updates"], time.time(), st["wall"]
     sums: dict[str, float] = {}

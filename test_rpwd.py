@@ -27,7 +27,7 @@ def step_state(**kw):
     """A neutral step of privileged quantities: on the centre line at cruise speed, nothing happening."""
     st = dict(lateral_offset=0.0, heading_error=0.0, speed=CFG.cruise_kmh / 3.6, v_par=CFG.cruise_kmh / 3.6,
               v_perp=0.0, ds=0.5, collision=False, lane_invasion=False, stalled_s=0.0, success=False,
-              spawn_offset=0.0, lead_gap=30.0, exceed_once=False, exceed_new=False, overtaken_new=False)
+              spawn_offset=0.0, lead_gap=30.0, overtaken=False, exceed_new=False, overtaken_new=False)
     st.update(kw)
     return st
 
@@ -79,7 +79,24 @@ def test_overtake_dense_signs():
     assert f(lead_gap=30.0)["lane_discipline"] > 0  # far from the lead: keep the lane
     assert f(lead_gap=30.0, spawn_offset=4.0)["lane_discipline"] < 0  # early lane change
     assert f(lead_gap=3.0, spawn_offset=4.0)["lane_discipline"] == 0  # beside the lead: free
-    assert f(lead_gap=-20.0, spawn_offset=4.0, exceed_once=True)["lane_discipline"] < 0  # come back
+    assert f(lead_gap=-5.0, spawn_offset=4.0)["lane_centre"] == 0  # just past it: still free
+    back = [f(lead_gap=-20.0, spawn_offset=dy) for dy in (4.0, 2.5, 1.0, 0.0)]  # past it: come back
+    assert back[0]["lane_discipline"] < 0 < back[2]["lane_discipline"]
+    assert [b["lane_centre"] for b in back] == sorted(b["lane_centre"] for b in back)  # pulls all the way in
+    assert back[-1]["lane_centre"] == 0 and f(lead_gap=30.0, spawn_offset=4.0)["lane_centre"] == 0  # only after
+    assert f(lead_gap=-5.0, spawn_offset=4.0, overtaken=True)["lane_centre"] < 0  # overtaken: window closed
+
+
+def test_overtake_dense_rewards_the_full_manoeuvre():
+    """Scripted episodes on one train route: the full overtake earns clearly more dense reward than
+    passing and staying in the passing lane, which earns more than following the lead."""
+    env = rpwd.make_env("overtake", "train", "dense", seed=0)
+    pass_stay = lambda obs, info: rpwd.scripted_overtake_action(info, pull_in=1e9)
+    follow = lambda obs, info: rpwd.scripted_overtake_action(info, pull_out=-1e9)
+    full = rpwd.run_episode(env, lambda obs, info: rpwd.scripted_overtake_action(info), route=0, seed=0)
+    stay = rpwd.run_episode(env, pass_stay, route=0, seed=0)
+    assert full["infos"][-1]["success"] and stay["infos"][-1]["exceed"] and not stay["infos"][-1]["overtaken"]
+    assert full["return"] > stay["return"] + 300 > rpwd.run_episode(env, follow, route=0, seed=0)["return"] + 300
 
 
 def test_sparse_reward_knobs():
@@ -742,6 +759,22 @@ def test_resume_after_kill(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "resuming" in r.stdout
     assert torch.load(ck, map_location="cpu", weights_only=True)["state"]["finished"]
+
+
+def test_resume_checks_only_the_knobs_that_touch_the_run(smoke_teacher):
+    """A finished lane run is not refused over overtake reward knobs, and is refused over its own."""
+    out = str(smoke_teacher)
+    r = cli("--stage", "teacher", "--preset", "smoke", "--out", out, "--set", "env.ot_centre=3.0")
+    assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
+    r = cli("--stage", "teacher", "--preset", "smoke", "--out", out, "--set", "env.lane_centre=3.0")
+    assert r.returncode == 2 and "env.lane_centre" in r.stderr
+
+
+def test_her_goal_stream_is_checkpointed(tmp_path):
+    cfg = smoke_cfg(tmp_path, method="sparse_her", train__env_steps=200)
+    ck = rpwd.load_checkpoint(rpwd.train(cfg) / "checkpoint.pt")
+    fresh = np.random.default_rng(cfg.seed + 7).bit_generator.state
+    assert ck["rng"]["her"]["bit_generator"] == fresh["bit_generator"] and ck["rng"]["her"] != fresh  # it advanced
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
