@@ -35,6 +35,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -2066,7 +2067,12 @@ def plot_report(runs: Path, summary: dict, out: Path) -> list[Path]:
     return paths
 
 
+RUN_RECORD = ("config.yaml", "argv.json", "metrics.jsonl", "eval.json", "curves.png")  # no checkpoint
+
+
 def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
+    """summary.json, tables.md and plots in `out`, plus each evaluated run's record under out/runs/, small
+    enough to commit."""
     runs, out = resolve(runs), resolve(out)
     summary = summarize(runs)
     if not summary:
@@ -2075,6 +2081,13 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     (out / "tables.md").write_text(markdown_tables(summary))
     plot_report(runs, summary, out)
+    if (out / "runs").resolve() != runs:
+        for ev in sorted(runs.glob("*/*/seed*/eval.json")):
+            dst = out / "runs" / ev.parent.relative_to(runs)
+            dst.mkdir(parents=True, exist_ok=True)
+            for name in RUN_RECORD:
+                if (ev.parent / name).exists():
+                    shutil.copy2(ev.parent / name, dst / name)
     return summary
 
 

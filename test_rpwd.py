@@ -674,6 +674,7 @@ def test_report_aggregates_across_seeds(tmp_path):
     for seed, (a, b) in enumerate([(80.0, 40.0), (100.0, 60.0)]):
         _fake_run(runs, "lane", "sparse_d", seed, a, b)
     _fake_run(runs, "lane", "sparse", 0, 10.0, 0.0)
+    (runs / "lane" / "sparse" / "seed0" / "checkpoint.pt").write_bytes(b"big")
     summary = rpwd.report(runs, tmp_path / "results")
     node = summary["lane"]["sparse_d"]
     assert node["seen"]["success"] == {"mean": 90.0, "std": 10.0} and node["unseen"]["success"]["mean"] == 50.0
@@ -683,6 +684,8 @@ def test_report_aggregates_across_seeds(tmp_path):
     assert (tmp_path / "results" / "curves_lane.png").exists() and (tmp_path / "results" / "bars_lane.png").exists()
     saved = json.loads((tmp_path / "results" / "summary.json").read_text())
     assert saved["lane"]["sparse_d"]["unseen"]["success"]["std"] == 10.0
+    assert (tmp_path / "results" / "runs" / "lane" / "sparse_d" / "seed1" / "eval.json").exists()
+    assert not list((tmp_path / "results" / "runs").rglob("checkpoint.pt"))
 
 
 # ----------------------------------------------------------------------------------------------------
