@@ -2022,6 +2022,32 @@ def markdown_tables(summary: dict) -> str:
     return "\n".join(out)
 
 
+def train_wall_clock(runs: str | Path) -> dict:
+    """wall[task][method] = {seed: training wall clock in s} of every evaluated run: the last `wall_s` of its
+    metrics.jsonl (it includes any time the process was stopped, and not the evaluation)."""
+    wall: dict = {}
+    order = {m: i for i, m in enumerate(METHOD_NAMES)}
+    for ev in sorted(resolve(runs).glob("*/*/seed*/eval.json"), key=lambda p: (p.parts[-4], order.get(p.parts[-3], 99), p)):
+        rows = [json.loads(l) for l in (ev.parent / "metrics.jsonl").read_text().splitlines() if '"wall_s"' in l]
+        if rows:
+            task, method, seed = ev.parts[-4], ev.parts[-3], ev.parts[-2]
+            wall.setdefault(task, {}).setdefault(method, {})[seed] = max(r["wall_s"] for r in rows)
+    return wall
+
+
+def wall_clock_table(wall: dict) -> str:
+    """Markdown: minutes per run (mean ± std over seeds) for each task x method, and the hours of all runs."""
+    out = ["### Training wall clock (min per run)\n", "| Task | Method | runs | min per run | total [h] |", "|---|---|---|---|---|"]
+    for task, methods in wall.items():
+        for m, seeds in methods.items():
+            ms = mean_std([v / 60 for v in seeds.values()])
+            out.append(f"| {task} | {METHOD_NAMES.get(m, m)} | {len(seeds)} | {ms['mean']:.1f} ± {ms['std']:.1f} | "
+                       f"{sum(seeds.values()) / 3600:.2f} |")
+    total = [v for methods in wall.values() for seeds in methods.values() for v in seeds.values()]
+    out.append(f"\nAll {len(total)} runs: {sum(total) / 3600:.2f} h of training wall clock.\n")
+    return "\n".join(out)
+
+
 def plot_report(runs: Path, summary: dict, out: Path) -> list[Path]:
     """Learning curves (eval success vs env steps, band = std across seeds) and seen/unseen bars."""
     import matplotlib
@@ -2079,7 +2105,7 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
         raise RpwdError(f"no eval.json under {runs}/<task>/<method>/seed*/; run --stage eval first")
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    (out / "tables.md").write_text(markdown_tables(summary))
+    (out / "tables.md").write_text(markdown_tables(summary) + "\n" + wall_clock_table(train_wall_clock(runs)))
     plot_report(runs, summary, out)
     if (out / "runs").resolve() != runs:
         for ev in sorted(runs.glob("*/*/seed*/eval.json")):

@@ -665,8 +665,8 @@ def _fake_run(root, task, method, seed, success_seen, success_unseen):
                                      "off_centre": 0.1, "km": 1.0}}
     (rd / "eval.json").write_text(json.dumps({"task": task, "method": method, "seed": seed,
                                               "splits": {"train": block(success_seen), "test": block(success_unseen)}}))
-    (rd / "metrics.jsonl").write_text("\n".join(json.dumps({"step": s, "eval/success": success_seen * s / 200})
-                                                for s in (100, 200)))
+    (rd / "metrics.jsonl").write_text("\n".join(json.dumps({"step": s, "wall_s": 6.0 * s * (seed + 1),
+                                                            "eval/success": success_seen * s / 200}) for s in (100, 200)))
 
 
 def test_report_aggregates_across_seeds(tmp_path):
@@ -686,6 +686,8 @@ def test_report_aggregates_across_seeds(tmp_path):
     assert saved["lane"]["sparse_d"]["unseen"]["success"]["std"] == 10.0
     assert (tmp_path / "results" / "runs" / "lane" / "sparse_d" / "seed1" / "eval.json").exists()
     assert not list((tmp_path / "results" / "runs").rglob("checkpoint.pt"))
+    # training wall clock: the last wall_s per run; sparse_d ran 1200 s and 2400 s -> 30 ± 10 min, 3 runs 1.33 h
+    assert "| lane | Sparse + D (ours) | 2 | 30.0 ± 10.0 | 1.00 |" in md and "All 3 runs: 1.33 h" in md
 
 
 # ----------------------------------------------------------------------------------------------------
