@@ -178,9 +178,13 @@ class TrainConfig:
     eval_every: int = 5_000  # env steps between short evaluations
     eval_episodes: int = 3
     log_every: int = 1_000  # env steps between metrics rows
-    ckpt_every: int = 250  # updates between checkpoints (and one at the end)
+    ckpt_every: int = 250  # updates between checkpoints (and one at the end) ...
+    ckpt_minutes: float = 3.0  # ... and at most this much wall clock apart, so a kill loses minutes, not a run
+    envs: int = 1  # environments stepped in one process with one batched policy forward per step
     threads: int = 2
-    bf16: bool = True  # bf16 autocast of the network forwards, as DreamerV3 computes (AMX here: ~3x on convs)
+    # bf16 autocast of the network matmuls and convs: "auto" turns it on only where it is fast (a CPU with
+    # AMX or AVX512-BF16, a CUDA device with bf16); without those units it is ~2.5x slower than fp32
+    bf16: str = "auto"  # auto | true | false
 
 
 @dataclass
@@ -246,6 +250,8 @@ def _coerce(key: str, value: Any, typ: Any) -> Any:
     """Check one value against its dataclass type; ints are accepted where floats are asked for."""
     if typ is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
+    if typ is str and isinstance(value, bool):  # YAML reads `true` as a bool; str knobs like train.bf16 take it
+        return str(value).lower()
     if typ in (int, float, str, bool):
         if isinstance(value, typ) and not (typ is int and isinstance(value, bool)):
             return value
@@ -320,7 +326,42 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     check_choice("method", cfg.method, METHODS)
     check_choice("device", cfg.device.split(":")[0], ("cpu", "cuda"))
     check_choice("method_cfg.reward", cfg.method_cfg.reward, REWARDS)
+    check_choice("train.bf16", cfg.train.bf16, BF16_CHOICES)
+    if cfg.train.envs < 1:
+        raise RpwdError(f"train.envs must be >= 1, got {cfg.train.envs}")
     return cfg
+
+
+BF16_CHOICES = ("auto", "true", "false")
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")  # the CPU units that make bf16 matmuls faster than fp32
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (Linux /proc/cpuinfo; empty elsewhere, which means fp32 under "auto")."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def use_bf16(setting: str, device: str = "cpu") -> bool:
+    """Resolve train.bf16: "true"/"false" force it; "auto" asks the hardware."""
+    check_choice("train.bf16", setting, BF16_CHOICES)
+    if setting != "auto":
+        return setting == "true"
+    if device.startswith("cuda"):
+        import torch
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    return bool(cpu_flags() & set(BF16_CPU_FLAGS))
+
+
+def precision_info(setting: str, device: str = "cpu") -> dict:
+    """What argv.json and the bench record: the setting, what ran, and the flags that decided it."""
+    return {"bf16_setting": setting, "bf16": use_bf16(setting, device),
+            "cpu_bf16_flags": sorted(cpu_flags() & set(BF16_CPU_FLAGS)), "cpu_avx512": "avx512f" in cpu_flags()}
 
 
 # =====================================================================================================
@@ -967,41 +1008,58 @@ def run_episode(env: DrivingEnv, policy, route: int | None = None, seed: int | N
 
 
 class Replay:
+    """`streams` rings side by side, one per environment, so a sequence never mixes two envs' steps.
+    Stream k owns slots [k * C, (k + 1) * C) with C = capacity // streams."""
+
     def __init__(self, capacity: int, bev_shape: tuple, seed: int, prioritized: bool = False,
-                 alpha: float = 0.7, beta: float = 0.7):
-        self.capacity, self.prioritized, self.alpha, self.beta = capacity, prioritized, alpha, beta
+                 alpha: float = 0.7, beta: float = 0.7, streams: int = 1):
+        self.streams, self.cap = streams, capacity // streams
+        self.capacity, self.prioritized, self.alpha, self.beta = self.cap * streams, prioritized, alpha, beta
+        n = self.capacity
         self.data = {
-            "bev": np.zeros((capacity, *bev_shape), np.uint8),  # images as uint8: 12 KB a step at 64x64
-            "flags": np.zeros((capacity, 2), np.float32), "goal": np.zeros((capacity, 2), np.float32),
-            "action": np.zeros(capacity, np.int64), "reward": np.zeros(capacity, np.float32),
-            "is_first": np.zeros(capacity, bool), "is_terminal": np.zeros(capacity, bool),
-            "achieved_goal": np.zeros((capacity, 2), np.float32), "desired_goal": np.zeros((capacity, 2), np.float32),
-            "heading": np.zeros(capacity, np.float32),
+            "bev": np.zeros((n, *bev_shape), np.uint8),  # images as uint8: 12 KB a step at 64x64
+            "flags": np.zeros((n, 2), np.float32), "goal": np.zeros((n, 2), np.float32),
+            "action": np.zeros(n, np.int64), "reward": np.zeros(n, np.float32),
+            "is_first": np.zeros(n, bool), "is_terminal": np.zeros(n, bool),
+            "achieved_goal": np.zeros((n, 2), np.float32), "desired_goal": np.zeros((n, 2), np.float32),
+            "heading": np.zeros(n, np.float32),
         }
-        self.priority = np.zeros(capacity, np.float64)  # per sequence start
-        self.size, self.pos = 0, 0
+        self.priority = np.zeros(n, np.float64)  # per sequence start
+        self.sizes, self.heads = np.zeros(streams, np.int64), np.zeros(streams, np.int64)
+        self.max_priority = 1.0
         self.rng = np.random.default_rng(seed)
 
-    def add(self, step: dict) -> None:
+    @property
+    def size(self) -> int:
+        return int(self.sizes.sum())
+
+    def add(self, step: dict, stream: int = 0) -> None:
+        i = stream * self.cap + self.heads[stream]
         for k, v in step.items():
-            self.data[k][self.pos] = v
-        self.priority[self.pos] = self.priority[:self.size].max() if self.size else 1.0
-        self.pos = (self.pos + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+            self.data[k][i] = v
+        self.priority[i] = self.max_priority
+        self.heads[stream] = (self.heads[stream] + 1) % self.cap
+        self.sizes[stream] = min(self.sizes[stream] + 1, self.cap)
 
     def add_step(self, obs: dict, info: dict, action: int = 0, reward: float = 0.0, first: bool = False,
-                 terminal: bool = False) -> None:
+                 terminal: bool = False, stream: int = 0) -> None:
         """Store obs_t with the action that led to it and the reward received on arriving."""
         self.add({"bev": obs["bev"], "flags": obs["flags"], "goal": obs["goal"], "action": action, "reward": reward,
                   "is_first": first, "is_terminal": terminal, "achieved_goal": info["achieved_goal"],
-                  "desired_goal": info["desired_goal"], "heading": info["heading"]})
+                  "desired_goal": info["desired_goal"], "heading": info["heading"]}, stream)
+
+    def fill(self) -> None:
+        """Mark every slot written (the bench tiles real frames over the whole ring first)."""
+        self.sizes[:], self.heads[:] = self.cap, 0
 
     def _valid_starts(self, T: int) -> np.ndarray:
-        """Starts whose T steps are all written and do not run across the write head."""
-        if self.size < self.capacity:
-            return np.arange(max(0, self.size - T + 1))
-        offs = (np.arange(self.capacity - T + 1) + self.pos) % self.capacity
-        return offs
+        """Global slots whose T steps are all written and do not run across their stream's write head."""
+        out = []
+        for k in range(self.streams):
+            n, head = int(self.sizes[k]), int(self.heads[k])
+            local = np.arange(max(0, n - T + 1)) if n < self.cap else (np.arange(self.cap - T + 1) + head) % self.cap
+            out.append(k * self.cap + local)
+        return np.concatenate(out)
 
     def sample(self, batch: int, T: int) -> tuple[dict, np.ndarray, np.ndarray]:
         starts = self._valid_starts(T)
@@ -1016,32 +1074,47 @@ class Replay:
         else:
             pick = self.rng.integers(len(starts), size=batch)
             weights = np.ones(batch)
-        idx = (starts[pick][:, None] + np.arange(T)) % self.capacity  # (B, T)
+        s = starts[pick]
+        base, local = (s // self.cap) * self.cap, s % self.cap
+        idx = base[:, None] + (local[:, None] + np.arange(T)) % self.cap  # (B, T), wrapping within a stream
         seq = {k: v[idx] for k, v in self.data.items()}
         seq["is_first"][:, 0] = True  # a sequence starts from the learned initial state
         seq["mask"] = np.ones((batch, T), np.float32)
-        return seq, starts[pick], weights.astype(np.float32)
+        return seq, s, weights.astype(np.float32)
 
     def update_priorities(self, starts: np.ndarray, losses: np.ndarray) -> None:
         if self.prioritized:
             self.priority[starts] = np.maximum(losses, 1e-6)
+            self.max_priority = max(self.max_priority, float(np.max(losses)))
+
+    def _order(self) -> np.ndarray:
+        """Written slots, stream by stream, oldest first."""
+        return np.concatenate([k * self.cap + (np.arange(n) + (self.heads[k] if n == self.cap else 0)) % self.cap
+                               for k, n in enumerate(self.sizes.tolist())])
 
     def state_dict(self) -> dict:
-        n = self.size
-        order = (np.arange(n) + (self.pos if n == self.capacity else 0)) % self.capacity  # oldest first
         import torch
-        return {"size": n, "priority": torch.from_numpy(self.priority[order].copy()),
+        order = self._order()
+        return {"sizes": torch.from_numpy(self.sizes.copy()), "priority": torch.from_numpy(self.priority[order].copy()),
+                "max_priority": self.max_priority,
                 **{f"data.{k}": torch.from_numpy(v[order].copy()) for k, v in self.data.items()},
                 "rng": self.rng.bit_generator.state}
 
     def load_state_dict(self, sd: dict) -> None:
-        n = int(sd["size"])
-        if n > self.capacity:
-            raise RpwdError(f"checkpoint replay holds {n} steps, more than replay_capacity {self.capacity}")
-        for k in self.data:
-            self.data[k][:n] = sd[f"data.{k}"].numpy()
-        self.priority[:n] = sd["priority"].numpy()
-        self.size, self.pos = n, n % self.capacity
+        sizes = sd["sizes"].numpy() if "sizes" in sd else np.array([int(sd["size"])])
+        if len(sizes) != self.streams or (sizes > self.cap).any():
+            raise RpwdError(f"checkpoint replay has {len(sizes)} streams of up to {sizes.max()} steps; this run has "
+                            f"{self.streams} of {self.cap} (train.envs and train.replay_capacity must match)")
+        off = 0
+        for k, n in enumerate(sizes.tolist()):
+            sl = slice(k * self.cap, k * self.cap + n)
+            for key in self.data:
+                self.data[key][sl] = sd[f"data.{key}"][off:off + n].numpy()
+            self.priority[sl] = sd["priority"][off:off + n].numpy()
+            off += n
+        self.sizes[:] = sizes
+        self.heads[:] = sizes % self.cap
+        self.max_priority = float(sd.get("max_priority", self.priority.max(initial=1.0)))
         self.rng.bit_generator.state = sd["rng"]
 
 
@@ -1092,16 +1165,18 @@ class TwoHot:
         return out
 
     def decode(self, logits: torch.Tensor) -> torch.Tensor:
-        return symexp((logits.softmax(-1) * self.bins).sum(-1))
+        # float32: a bf16 softmax over 255 bins is off by 0.2-0.4% in the decoded value
+        return symexp((logits.float().softmax(-1) * self.bins).sum(-1))
 
     def loss(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """Cross-entropy of the two-hot target under the predicted bins, per element."""
-        return -(self.encode(target) * logits.log_softmax(-1)).sum(-1)
+        """Cross-entropy of the two-hot target under the predicted bins, per element (float32)."""
+        return -(self.encode(target.float()) * logits.float().log_softmax(-1)).sum(-1)
 
 
 def sample_index(probs: torch.Tensor) -> torch.Tensor:
     """Categorical sample over the last axis by inverse CDF: one uniform per distribution, which is
     several times cheaper on the CPU than torch.multinomial's exponential draws per class."""
+    probs = probs.float()  # a bf16 cumsum near 1 has steps of 0.004: it never draws a 0.1% class past the argmax
     u = torch.rand(*probs.shape[:-1], 1, device=probs.device)
     return (probs.cumsum(-1) < u * probs.sum(-1, keepdim=True)).sum(-1).clamp(max=probs.shape[-1] - 1)
 
@@ -1189,8 +1264,9 @@ class RSSM(nn.Module):
         self.post_net = mlp(deter + embed, hidden, 1, stoch * classes)
 
     def logits(self, raw: torch.Tensor) -> torch.Tensor:
-        """Raw (N, S*K) -> log-probs (N, S, K) with `unimix` of uniform mixed in."""
-        probs = raw.view(*raw.shape[:-1], self.stoch, self.classes).softmax(-1)
+        """Raw (N, S*K) -> float32 log-probs (N, S, K) with `unimix` of uniform mixed in."""
+        # float32 before the softmax: in bf16 the 1% unimix floor of a peaked latent rounds away
+        probs = raw.float().view(*raw.shape[:-1], self.stoch, self.classes).softmax(-1)
         return torch.log((1 - self.unimix) * probs + self.unimix / self.classes)
 
     def sample(self, logits: torch.Tensor) -> torch.Tensor:
@@ -1200,8 +1276,9 @@ class RSSM(nn.Module):
         return onehot + probs - probs.detach()
 
     def initial(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Learned h_0 = tanh(w) and z_0 = the one-hot mode of its prior (DreamerV3), float32."""
         deter = torch.tanh(self.init_deter).expand(n, -1)
-        stoch = self.logits(self.prior_net(deter)).exp()  # the prior's probabilities at the initial state
+        stoch = F.one_hot(self.logits(self.prior_net(deter)).argmax(-1), self.classes).float()
         return deter, stoch
 
     def img_step(self, deter, stoch, action) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1266,8 +1343,9 @@ class Actor(nn.Module):
         self.net, self.unimix, self.actions = mlp(feat, units, layers, actions), unimix, actions
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
-        """Log-probs over the 10 actions with `unimix` uniform mixed in."""
-        probs = self.net(feat).softmax(-1)
+        """float32 log-probs over the 10 actions with `unimix` uniform mixed in."""
+        # float32 before the softmax: in bf16 a p = 0.99 actor loses the unimix floor past its argmax
+        probs = self.net(feat).float().softmax(-1)
         return torch.log((1 - self.unimix) * probs + self.unimix / self.actions)
 
 
@@ -1349,6 +1427,7 @@ class Agent(nn.Module):
             p.requires_grad_(False)
         self.register_buffer("retnorm", torch.zeros(2))  # EMA of the 5th and 95th return percentiles
         self.device = torch.device(cfg.device)
+        self.bf16 = use_bf16(tr.bf16, cfg.device)
         self.to(self.device)
         for conv in (self.wm.encoder, self.wm.decoder):  # oneDNN's fast conv layout
             conv.to(memory_format=torch.channels_last)
@@ -1363,7 +1442,7 @@ class Agent(nn.Module):
         self.__dict__["teacher"] = teacher
 
     def _autocast(self):
-        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.train.bf16)
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
 
     def encode(self, img: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
         """image_input (N, 3, H, W) and (N, 4) -> embedding (N, E), float32."""
@@ -1377,22 +1456,35 @@ class Agent(nn.Module):
 
     # ---- acting -------------------------------------------------------------------------------------
     @torch.no_grad()
-    def policy_step(self, obs: dict, state, greedy: bool = False):
-        """One env step of filtering + acting. state = (deter, stoch, prev one-hot action) or None."""
-        bev = torch.as_tensor(obs["bev"], device=self.device).unsqueeze(0)
-        vec = torch.as_tensor(np.concatenate([obs["flags"], obs["goal"]]), device=self.device).unsqueeze(0)
+    def act(self, obs: dict, state, first: np.ndarray, greedy: bool = False) -> tuple[np.ndarray, tuple]:
+        """One filtering + acting step for N envs in one batched forward. obs: stacked arrays (N, ...);
+        state = (deter, stoch, prev one-hot action) or None; first (N,): envs whose episode starts here
+        (their state restarts from the learned initial state). Returns actions (N,) and the new state."""
+        n = len(first)
+        bev = torch.as_tensor(obs["bev"], device=self.device)
+        vec = torch.as_tensor(np.concatenate([obs["flags"], obs["goal"]], -1), device=self.device)
         embed = self.encode(image_input(bev), vec)
+        init_d, init_s = self.wm.rssm.initial(n)
         if state is None:
-            deter, stoch = self.wm.rssm.initial(1)
-            prev = torch.zeros(1, 10, device=self.device)
+            deter, stoch, prev = init_d, init_s, torch.zeros(n, 10, device=self.device)
         else:
+            keep = torch.as_tensor(~np.asarray(first, bool), device=self.device).float().unsqueeze(-1)
             deter, stoch, prev = state
+            deter = keep * deter + (1 - keep) * init_d
+            stoch = keep.unsqueeze(-1) * stoch + (1 - keep).unsqueeze(-1) * init_s
+            prev = prev * keep
         deter, _ = self.wm.rssm.img_step(deter, stoch, prev)
         post = self.wm.rssm.logits(self.wm.rssm.post_net(torch.cat([deter, embed], -1)))
         stoch = self.wm.rssm.sample(post)
         logits = self.actor(feat_of(deter, stoch))
-        a = int(logits.argmax(-1)) if greedy else int(sample_index(logits.exp()))
-        return a, (deter, stoch, F.one_hot(torch.tensor([a], device=self.device), 10).float())
+        a = logits.argmax(-1) if greedy else sample_index(logits.exp())
+        return a.cpu().numpy(), (deter, stoch, F.one_hot(a, 10).float())
+
+    def policy_step(self, obs: dict, state, greedy: bool = False):
+        """act() for one env: obs is one env's dict; state None starts an episode."""
+        a, state = self.act({k: np.asarray(v)[None] for k, v in obs.items()}, state,
+                            np.array([state is None]), greedy)
+        return int(a[0]), state
 
     # ---- learning -----------------------------------------------------------------------------------
     def to_tensors(self, seq: dict) -> dict:
@@ -1420,7 +1512,7 @@ class Agent(nn.Module):
             "image": (img - target).square().sum((1, 2, 3)).view(B, T) * tr.image_scale,
             "vector": ((vec - vec_t) ** 2).sum(-1).view(B, T) * tr.vec_scale,
             "reward": self.twohot.loss(self.wm.reward(feat), b["reward"] * tr.reward_scale) * tr.reward_loss_scale,
-            "cont": F.binary_cross_entropy_with_logits(self.wm.cont(feat).squeeze(-1), 1 - b["is_terminal"].float(),
+            "cont": F.binary_cross_entropy_with_logits(self.wm.cont(feat).squeeze(-1).float(), 1 - b["is_terminal"].float(),
                                                        reduction="none") * tr.cont_scale,
         }
         dyn, rep = kl_losses(lat["post"], lat["prior"], tr.free_nats)
@@ -1461,27 +1553,38 @@ class Agent(nn.Module):
             acts.append(a)
         return torch.stack(feats), torch.stack(acts)
 
+    @torch.no_grad()
+    def imagined_targets(self, feats: torch.Tensor, start_w: torch.Tensor) -> dict:
+        """Rewards, discounts, values, lambda-returns, weights and the return scale of an imagined rollout,
+        all in float32 (the heads' matmuls may run in bf16). In bf16, gamma = 0.997 rounds to 0.99609 (a
+        horizon of 256, not 333) and continuation probabilities in (0.996, 1) cannot be represented."""
+        tr = self.cfg.train
+        reward = self.twohot.decode(self.wm.reward(feats[1:]))  # (H, N)
+        disc = tr.gamma * torch.sigmoid(self.wm.cont(feats[1:]).squeeze(-1).float())  # d_t = gamma * P(cont)
+        value = self.twohot.decode(self.critic(feats))  # (H + 1, N)
+        ret = lambda_return(reward, disc, value, tr.lam)  # (H, N)
+        weight = start_w * torch.cumprod(torch.cat([torch.ones_like(disc[:1]), disc[:-1]]), 0)
+        lo, hi = torch.quantile(ret.flatten(), torch.tensor([0.05, 0.95], device=ret.device))
+        self.retnorm.mul_(tr.retnorm_decay).add_((1 - tr.retnorm_decay) * torch.stack([lo, hi]))
+        scale = torch.clamp(self.retnorm[1] - self.retnorm[0], min=1.0)
+        return {"reward": reward, "disc": disc, "value": value, "ret": ret, "weight": weight, "scale": scale}
+
     def actor_critic_loss(self, lat: dict, b: dict) -> tuple[torch.Tensor, torch.Tensor, dict]:
         tr = self.cfg.train
         start_w = (b["mask"] * (1 - b["is_terminal"].float())).flatten()  # no imagining past a terminal
         with torch.no_grad():
             feats, acts = self.imagine(lat["deter"].flatten(0, 1).detach(), lat["stoch"].flatten(0, 1).detach())
-            reward = self.twohot.decode(self.wm.reward(feats[1:]))
-            disc = tr.gamma * torch.sigmoid(self.wm.cont(feats[1:]).squeeze(-1))
-            value = self.twohot.decode(self.critic(feats))
-            ret = lambda_return(reward, disc, value, tr.lam)  # (H, N)
-            weight = start_w * torch.cumprod(torch.cat([torch.ones_like(disc[:1]), disc[:-1]]), 0)
-            lo, hi = torch.quantile(ret.flatten(), torch.tensor([0.05, 0.95], device=ret.device))
-            self.retnorm.mul_(tr.retnorm_decay).add_((1 - tr.retnorm_decay) * torch.stack([lo, hi]))
-            scale = torch.clamp(self.retnorm[1] - self.retnorm[0], min=1.0)
+            tg = self.imagined_targets(feats, start_w)
+            ret, value, scale = tg["ret"], tg["value"], tg["scale"]
             adv = (ret - value[:-1]) / scale
-            slow = self.slow_critic(feats[:-1]).softmax(-1)
+            slow = self.slow_critic(feats[:-1]).float().softmax(-1)
+        weight, reward = tg["weight"], tg["reward"]
         logp = self.actor(feats[:-1])  # (H, N, A)
         ent = -(logp.exp() * logp).sum(-1)
         logp_a = logp.gather(-1, acts.unsqueeze(-1)).squeeze(-1)
         actor_loss = -(weight * (logp_a * adv + tr.entropy * ent)).mean()
         crit_logits = self.critic(feats[:-1])
-        crit = self.twohot.loss(crit_logits, ret) - tr.slowreg * (slow * crit_logits.log_softmax(-1)).sum(-1)
+        crit = self.twohot.loss(crit_logits, ret) - tr.slowreg * (slow * crit_logits.float().log_softmax(-1)).sum(-1)
         critic_loss = (weight * crit).mean()
         return actor_loss, critic_loss, {"actor": actor_loss.detach(), "critic": critic_loss.detach(),
                                          "entropy": ent.mean().detach(), "imag_return": ret.mean().detach(),
@@ -1619,28 +1722,33 @@ def load_teacher(cfg: Config) -> Agent:
 
 
 class Progress:
-    """One status line: env steps, rate, ETA and the last episode; redrawn in place on a terminal."""
+    """One status line: env steps, rate, ETA and the last episode; redrawn in place on a terminal. The rate
+    and ETA come from the current phase only (prefill runs far faster than training), and a window restarts
+    after each evaluation, so the first line after prefill already shows the training rate."""
 
-    def __init__(self, label: str, total: int, start: int):
-        self.label, self.total, self.start = label, total, start
-        self.last = time.time()
+    def __init__(self, label: str, total: int, start: int, prefill: int = 0):
+        self.label, self.total, self.prefill = label, total, prefill
         self.tty = sys.stderr.isatty()
+        self.phase, self.last_print = "prefill", 0.0
+        self.t0, self.step0, self.upd0 = time.time(), start, 0
+
+    def start_phase(self, phase: str, step: int, updates: int) -> None:
+        self.phase, self.t0, self.step0, self.upd0 = phase, time.time(), step, updates
 
     def show(self, step: int, updates: int, u0: int, extra: str, force: bool = False) -> None:
         now = time.time()
-        if not force and now - self.last < (1.0 if self.tty else 30.0):
+        el = now - self.t0
+        if not force and (now - self.last_print < (1.0 if self.tty else 30.0) or el < (1.0 if self.tty else 10.0)):
             return
-        # rates over the last window, so the ETA follows the current phase (prefill is much faster)
-        el = max(now - self.last, 1e-9)
-        prev_step, prev_upd = getattr(self, "_prev", (self.start, u0))
-        sps, ups = (step - prev_step) / el, (updates - prev_upd) / el
-        self.last, self._prev = now, (step, updates)
-        eta = (self.total - step) / sps if sps > 0 else float("inf")
-        eta_s = "?" if not math.isfinite(eta) else f"{int(eta // 60)}m{int(eta % 60):02d}s"
+        self.last_print = now
+        sps, ups = (step - self.step0) / max(el, 1e-9), (updates - self.upd0) / max(el, 1e-9)
+        todo, what = (self.prefill - step, "prefill ETA") if self.phase == "prefill" else (self.total - step, "ETA")
+        eta = todo / sps if sps > 0 else float("inf")
+        eta_s = what + (" ?" if not math.isfinite(eta) else f" {int(eta // 60)}m{int(eta % 60):02d}s")
         frac = step / max(self.total, 1)
         bar = "#" * int(20 * frac) + "-" * (20 - int(20 * frac))
         line = (f"{self.label} [{bar}] {step}/{self.total} env steps | {sps:.0f} env/s | {ups:.2f} upd/s | "
-                f"ETA {eta_s} | {extra}")
+                f"{eta_s} | {extra}")
         sys.stderr.write(("\r" + line + "\033[K") if self.tty else line + "\n")
         sys.stderr.flush()
 
@@ -1679,20 +1787,56 @@ def aggregate(episodes: list[dict]) -> dict:
     return out
 
 
-def policy_episodes(agent: Agent, cfg: Config, split: str, episodes: int | None, seed: int = 0) -> list[dict]:
-    """Greedy episodes cycling through the split's routes (every route once when episodes is None)."""
-    env = make_env(cfg.task, split, cfg.method_cfg.reward, **dataclasses.asdict(cfg.env))
-    n = len(env.routes) if episodes is None else episodes
-    out = []
-    for e in range(n):
-        state = [None]
+def stack_obs(obs: list[dict]) -> dict:
+    return {k: np.stack([o[k] for o in obs]) for k in obs[0]}
 
-        def act(obs, info):
-            a, state[0] = agent.policy_step(obs, state[0], greedy=True)
-            return a
-        ep = run_episode(env, act, route=e % len(env.routes), seed=seed + e)
-        out.append({**episode_metrics(ep["infos"]), "return": ep["return"], "route": env.routes[e % len(env.routes)].name})
+
+def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]], greedy: bool = True) -> list[dict]:
+    """Episodes of the agent's policy in parallel, one batched forward per step over every env. jobs: one
+    (route, seed) per episode, handed to envs as they come free; an env with no job left idles. Returns
+    run_episode-like dicts (infos, return) in job order."""
+    queue, out = list(enumerate(jobs)), [None] * len(jobs)
+    cur = [None] * len(envs)  # per env: [job index, obs, infos, return]
+    state, first = None, np.zeros(len(envs), bool)
+
+    def start(k: int) -> None:
+        if queue:
+            j, (route, seed) = queue.pop(0)
+            obs, info = envs[k].reset(seed=seed, options={"route": route})
+            cur[k], first[k] = [j, obs, [info], 0.0], True
+        else:
+            cur[k] = None
+
+    for k in range(len(envs)):
+        start(k)
+    idle = next(c[1] for c in cur if c is not None)  # an observation to feed idle envs
+    while any(c is not None for c in cur):
+        acts, state = agent.act(stack_obs([c[1] if c else idle for c in cur]), state, first.copy(), greedy)
+        first[:] = False
+        for k, c in enumerate(cur):
+            if c is None:
+                continue
+            obs, r, term, trunc, info = envs[k].step(int(acts[k]))
+            c[1], c[3] = obs, c[3] + r
+            c[2].append(info)
+            if term or trunc:
+                out[c[0]] = {"infos": c[2], "return": c[3]}
+                start(k)
     return out
+
+
+def policy_episodes(agent: Agent, cfg: Config, split: str, episodes: int | None, seed: int = 0,
+                    greedy: bool = True, n_envs: int = 16) -> list[dict]:
+    """Episodes cycling through the split's routes (every route once when episodes is None), up to
+    n_envs at a time; episode e starts route e % routes with seed + e (spawn jitter varies with it)."""
+    env_kw = dataclasses.asdict(cfg.env)
+    envs = [make_env(cfg.task, split, cfg.method_cfg.reward, **env_kw)]
+    routes = [r.name for r in envs[0].routes]
+    n = len(routes) if episodes is None else episodes
+    envs += [make_env(cfg.task, split, cfg.method_cfg.reward, **env_kw) for _ in range(min(n, n_envs) - 1)]
+    eps = run_policy_episodes(envs, agent, [(e % len(routes), seed + e) for e in range(n)], greedy)
+    return [{**episode_metrics(ep["infos"]), "return": ep["return"], "route": routes[e % len(routes)]}
+            for e, ep in enumerate(eps)]
 
 
 def train(cfg: Config, argv: list[str] | None = None) -> Path:
@@ -1708,10 +1852,11 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     label = f"{cfg.method} {cfg.task} seed{cfg.seed}"
     teacher = load_teacher(cfg) if (mc.distill or mc.init_from_teacher or mc.policy_distill) else None
     agent = Agent(cfg)
-    env = make_env(cfg.task, "train", mc.reward, **dataclasses.asdict(cfg.env))
-    replay = Replay(tr.replay_capacity, env.observation_space["bev"].shape, cfg.seed, tr.prioritized, tr.alpha, tr.beta)
+    envs = [make_env(cfg.task, "train", mc.reward, **dataclasses.asdict(cfg.env)) for _ in range(tr.envs)]
+    replay = Replay(tr.replay_capacity, envs[0].observation_space["bev"].shape, cfg.seed, tr.prioritized, tr.alpha,
+                    tr.beta, streams=tr.envs)  # one ring per env, so no sequence mixes two envs
     rng, her_rng = np.random.default_rng(cfg.seed), np.random.default_rng(cfg.seed + 7)  # actions, HER goals
-    st = {"step": 0, "updates": 0, "episodes": 0, "credit": 0.0, "wall": 0.0, "finished": False}
+    st = {"step": 0, "updates": 0, "episodes": 0, "resets": 0, "credit": 0.0, "wall": 0.0, "finished": False}
     cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
     if ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
@@ -1720,7 +1865,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         if diff:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
                             f"use another --out or remove the run directory")
-        st = dict(ck["state"])
+        st = {"resets": ck["state"]["episodes"], **ck["state"]}
         if st["finished"] and st["step"] >= tr.env_steps:
             print(f"{label}: already finished at {st['step']} env steps; nothing to do ({rd})")
             return rd
@@ -1740,14 +1885,18 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     else:
         (rd / "config.yaml").write_text(cfg_yaml)
         (rd / "argv.json").write_text(json.dumps({"argv": argv if argv is not None else sys.argv,
-                                                  "machine": machine_info()}, indent=2))
+                                                  "machine": machine_info(),
+                                                  "precision": precision_info(tr.bf16, cfg.device)}, indent=2))
         (rd / "metrics.jsonl").write_text("")
         if teacher is not None and mc.init_from_teacher:  # ablation: start from the teacher's world model,
             sd = {k: v for k, v in teacher.wm.state_dict().items() if not k.startswith("reward.")}
             agent.wm.load_state_dict(sd, strict=False)  # except the reward head (dense vs sparse)
     agent.attach_teacher(teacher if (mc.distill or mc.policy_distill) else None)
 
+    last_ckpt = [time.time()]
+
     def checkpoint() -> None:
+        last_ckpt[0] = time.time()
         save_checkpoint(ckpt_path, {
             "format": CKPT_FORMAT, "config": cfg_yaml, "state": dict(st), "latent": latent_shapes(cfg),
             "agent": agent.state_dict(), "opt_wm": agent.opt_wm.state_dict(),
@@ -1762,47 +1911,55 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     k_plus_1 = cfg.her.k + 1 if mc.her else 1
     base_batch = max(1, tr.batch_size // k_plus_1)  # HER copies count toward the batch: same compute
     per_update = base_batch * k_plus_1 * tr.seq_len
-    prog = Progress(label, tr.env_steps, st["step"])
+    prog = Progress(label, tr.env_steps, st["step"], tr.prefill)
     u0, t_start, wall0 = st["updates"], time.time(), st["wall"]
     sums: dict[str, float] = {}
     n_sums, recent = 0, []
-    obs, info, pstate, ep_ret = None, None, None, 0.0
+    obs, pstate, ep_ret = [None] * tr.envs, None, [0.0] * tr.envs
+    crossed = lambda every, before: st["step"] // every > before // every or st["step"] >= tr.env_steps
     while st["step"] < tr.env_steps:
-        if obs is None:
-            obs, info = env.reset(seed=cfg.seed * 100_003 + st["episodes"])
-            pstate, ep_ret = None, 0.0
-            replay.add_step(obs, info, first=True)
+        first = np.zeros(tr.envs, bool)
+        for k, env in enumerate(envs):
+            if obs[k] is None:
+                obs[k], info = env.reset(seed=cfg.seed * 100_003 + st["resets"])
+                st["resets"] += 1
+                ep_ret[k], first[k] = 0.0, True
+                replay.add_step(obs[k], info, first=True, stream=k)
         if st["step"] < tr.prefill:
-            a = int(rng.integers(10))
+            acts = rng.integers(10, size=tr.envs)
         else:
-            a, pstate = agent.policy_step(obs, pstate)
-        obs, r, term, trunc, info = env.step(a)
-        st["step"] += 1
-        ep_ret += r
-        replay.add_step(obs, info, a, r, terminal=term)
-        if term or trunc:
-            st["episodes"] += 1
-            recent = (recent + [(ep_ret, float(info["success"]))])[-20:]
-            obs = None
-        if st["step"] >= tr.prefill:
-            st["credit"] += tr.train_ratio / per_update
-            while st["credit"] >= 1.0:
-                seq, starts, weights = replay.sample(base_batch, tr.seq_len)
-                if mc.her:
-                    seq = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env)
-                    weights = np.repeat(weights, k_plus_1)
-                logs, seq_loss = agent.update(seq, weights if tr.prioritized else None,
-                                              where=f"update {st['updates'] + 1} of {ckpt_path.parent}")
-                replay.update_priorities(starts, seq_loss[::k_plus_1])
-                st["credit"] -= 1.0
-                st["updates"] += 1
-                for k, v in logs.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                n_sums += 1
-                if st["updates"] % tr.ckpt_every == 0:
-                    st["wall"] = wall0 + time.time() - t_start
-                    checkpoint()
-        if st["step"] % tr.log_every == 0 or st["step"] == tr.env_steps:
+            if prog.phase != "train":
+                prog.start_phase("train", st["step"], st["updates"])
+            acts, pstate = agent.act(stack_obs(obs), pstate, first)
+        before = st["step"]
+        for k, env in enumerate(envs[:tr.env_steps - st["step"]]):  # the last round may step fewer envs
+            o, r, term, trunc, info = env.step(int(acts[k]))
+            st["step"] += 1
+            ep_ret[k] += r
+            replay.add_step(o, info, int(acts[k]), r, terminal=term, stream=k)
+            obs[k] = o
+            if term or trunc:
+                st["episodes"] += 1
+                recent = (recent + [(ep_ret[k], float(info["success"]))])[-20:]
+                obs[k] = None
+        st["credit"] += max(0, st["step"] - max(before, tr.prefill)) * tr.train_ratio / per_update
+        while st["credit"] >= 1.0:
+            seq, starts, weights = replay.sample(base_batch, tr.seq_len)
+            if mc.her:
+                seq = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env)
+                weights = np.repeat(weights, k_plus_1)
+            logs, seq_loss = agent.update(seq, weights if tr.prioritized else None,
+                                          where=f"update {st['updates'] + 1} of {ckpt_path.parent}")
+            replay.update_priorities(starts, seq_loss[::k_plus_1])
+            st["credit"] -= 1.0
+            st["updates"] += 1
+            for k, v in logs.items():
+                sums[k] = sums.get(k, 0.0) + v
+            n_sums += 1
+            if st["updates"] % tr.ckpt_every == 0 or time.time() - last_ckpt[0] > 60 * tr.ckpt_minutes:
+                st["wall"] = wall0 + time.time() - t_start
+                checkpoint()
+        if crossed(tr.log_every, before):
             st["wall"] = wall0 + time.time() - t_start
             row = {"step": st["step"], "updates": st["updates"], "episodes": st["episodes"], "wall_s": round(st["wall"], 1),
                    **{k: v / max(n_sums, 1) for k, v in sums.items()}}
@@ -1811,12 +1968,16 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
                 row["train/success"] = 100.0 * float(np.mean([x[1] for x in recent]))
             log(row)
             sums, n_sums = {}, 0
-        if st["step"] % tr.eval_every == 0 or st["step"] == tr.env_steps:
+        if crossed(tr.eval_every, before):
             ev = aggregate(policy_episodes(agent, cfg, "train", tr.eval_episodes, seed=10_000 + st["step"]))
             log({"step": st["step"], "updates": st["updates"], "wall_s": round(wall0 + time.time() - t_start, 1),
                  **{f"eval/{k}": v for k, v in ev.items()}})
-        last = f"ret {recent[-1][0]:.0f} | succ(20) {100 * np.mean([x[1] for x in recent]):.0f}%" if recent else "prefill"
-        prog.show(st["step"], st["updates"], u0, last)
+            prog.start_phase(prog.phase, st["step"], st["updates"])  # the eval's time is not the phase's rate
+        if time.time() - last_ckpt[0] > 60 * tr.ckpt_minutes:  # also during prefill and between updates
+            st["wall"] = wall0 + time.time() - t_start
+            checkpoint()
+        last = f"ret {recent[-1][0]:.0f} | succ(20) {100 * np.mean([x[1] for x in recent]):.0f}%" if recent else "no episode yet"
+        prog.show(st["step"], st["updates"], u0, ("prefill | " if st["step"] < tr.prefill else "") + last)
     prog.show(st["step"], st["updates"], u0, "done", force=True)
     prog.close()
     st["wall"], st["finished"] = wall0 + time.time() - t_start, True
@@ -2212,7 +2373,7 @@ def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None
     for v in (*replay.data.values(), replay.priority):
         for s in range(n, tr.replay_capacity, n):
             v[s:s + n] = v[:min(n, tr.replay_capacity - s)]
-    replay.size, replay.pos = tr.replay_capacity, 0
+    replay.fill()
     seq, _, _ = replay.sample(tr.batch_size, tr.seq_len)
     b = agent.to_tensors(seq)
 
