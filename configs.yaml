@@ -17,12 +17,13 @@ presets:
     model: {cnn_depth: 4, vec_units: 8, deter: 32, stoch: 4, classes: 4, hidden: 32, units: 32, layers: 1}
     train: {env_steps: 300, prefill: 150, batch_size: 4, seq_len: 8, train_ratio: 32, replay_capacity: 2000,
             horizon: 5, eval_every: 300, eval_episodes: 1, log_every: 100, ckpt_every: 10}
-  # sized to learn on a 2-core CPU in minutes
+  # sized for a 2-core CPU, where one update costs as much as hundreds of env steps: many cheap env steps
+  # (8 envs, one batched policy forward) and a low replay ratio, so a run takes about 10 minutes
   cpu:
     model: {cnn_depth: 16, deter: 256, stoch: 16, classes: 16, hidden: 256, units: 256, layers: 2}
     # (lrs above the paper's 1e-4 / 3e-5: with those the actor was still near-uniform after 650 updates)
-    train: {env_steps: 10000, prefill: 1000, batch_size: 16, seq_len: 32, train_ratio: 96, replay_capacity: 100000,
-            wm_lr: 3.0e-4, ac_lr: 1.0e-4, eval_every: 1000, eval_episodes: 3, log_every: 500}
+    train: {env_steps: 50000, prefill: 2000, envs: 8, batch_size: 16, seq_len: 16, train_ratio: 4.5, replay_capacity: 50000,
+            wm_lr: 3.0e-4, ac_lr: 1.0e-4, eval_every: 5000, eval_episodes: 12, log_every: 1000}
   # the paper's Tables wm-arch and ac-train, for a GPU
   paper:
     env: {bev_size: 128}
@@ -41,5 +42,6 @@ methods:
   sparse_her: {}
   sparse_d: {}
   sparse_d_her: {}
+  sparse_d_code: {}
   sparse_init: {}
   sparse_pd: {}

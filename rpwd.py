@@ -117,10 +117,15 @@ class EnvConfig:
     # -c * |dy| from the spawn lane once past the passing window: the authors' base reward follows waypoints
     # of the spawn lane, so it pulls the ego back after the pass; without it the teacher stayed left
     ot_centre: float = 0.5
+    # -c per step: following the lead to the goal takes twice the steps of passing it, so without this the
+    # per-step terms paid following (1 123, scripted, seen routes) almost as well as the full manoeuvre (1 196)
+    ot_time: float = 1.0
     ot_exceed: float = 200.0
     ot_overtake: float = 200.0
     ot_overtake_ahead: float = 8.0  # m ahead of the lead ...
     ot_overtake_centre: float = 0.68  # ... and this close to the spawn lane centre
+    # success is reaching the goal (paper's metric, authors' sparse reward); True also demands the overtake
+    ot_success_needs_overtake: bool = False
     ot_band_right: float = 2.0  # leaving [-right, lane_width + left] around the spawn lane ends it
     ot_band_left: float = 2.0
     # Lead vehicle (authors' code: steer 0.04 flipping at +-0.2 m, triggered within 20 m)
@@ -195,6 +200,7 @@ class MethodConfig:
     distill: bool = False  # world-model latent alignment toward the frozen teacher
     init_from_teacher: bool = False  # ablation: start the world model from the teacher's weights
     policy_distill: bool = False  # ablation: KL(teacher actor || student actor) on replay states
+    code_distill: bool = False  # the released code's extra imagination terms (see code_distill_losses)
 
 
 @dataclass
@@ -204,6 +210,16 @@ class DistillConfig:
     prior_deter: float = 1.0  # MSE of the one-step open-loop deter (the prior path, see RSSM.observe)
     prior_stoch: float = 1.0  # KL(teacher prior || student prior)
     policy: float = 1.0  # sparse_pd only: weight of KL(teacher actor || student actor)
+    # sparse_d_code only: the released code's second world-model step (dreamerv3.yaml loss_scales)
+    imag_reward: float = 0.5  # bisim_imag_reward_mse: MSE(student reward head, teacher reward head)
+    imag_next_kl: float = 0.1  # bisim_imag_next_kl: KL(teacher next prior || student next prior)
+    imag_next_deter: float = 0.1  # bisim_imag_next_deter: MSE of the next deter (mean over elements)
+    pair: float = 0.5  # bisim_pair: Huber of the calibrated phi gap against the teacher's bisimulation target
+    pair_dim: int = 128  # bisim_dim: width of the phi head's output
+    pair_steps: int = 4  # bisim_ms_steps: K steps of teacher reward and transition gaps in the target
+    pair_gamma: float = 0.99  # bisim_gamma (transition term) and bisim_ms_gamma (per step of the window)
+    pair_alpha_r: float = 1.0  # bisim_alpha_r: weight of the reward gap
+    pair_clip: float = 10.0  # bisim_target_clip: the EMA-normalised target is clipped to [0, clip]
 
 
 @dataclass
@@ -236,6 +252,9 @@ METHODS = {
     "sparse_her": MethodConfig(reward="sparse", her=True),
     "sparse_d": MethodConfig(reward="sparse", distill=True),
     "sparse_d_her": MethodConfig(reward="sparse", her=True, distill=True),
+    # the authors' released student (agent_student_bisim.py): sparse_d plus a second world-model step on
+    # imagined rollouts that pulls the student's reward head toward the teacher's dense one
+    "sparse_d_code": MethodConfig(reward="sparse", distill=True, code_distill=True),
     "sparse_init": MethodConfig(reward="sparse", init_from_teacher=True),
     "sparse_pd": MethodConfig(reward="sparse", policy_distill=True),
 }
@@ -478,36 +497,49 @@ def _cut(pieces, s0, s1) -> list:
     return out
 
 
-LANE_ROUTE_M = 150.0  # driven length of every lane route
+# Lane routes are 50-75 m of road: the authors' four CARLA lane spawns lie 47-75 m from their goals. At 150 m
+# a uniformly random driver never reached a goal (0 of 300 episodes), so a sparse student never saw a reward.
+LANE_ROUTE_M = (50.0, 75.0)  # driven length range of the lane routes
 LEAD_IN, RUN_OUT = 10.0, 40.0  # road drawn before the spawn and after the goal
+LANE_TRAIN_ROUTES, LANE_TEST_PER_KIND = 12, 3
 
 
 def lane_routes(split: str, width: float) -> list[Route]:
-    """train: 10 non-overlapping sub-routes of one long winding reference road (seed 7).
-    test: separately generated roads (seed 11) of three kinds, two each: multi-turn, single-turn, straight."""
+    """train: 12 non-overlapping sub-routes (50-75 m) of one long winding reference road (seed 7), whose
+    bends (radius 60-150 m) a random driver sometimes survives: about 4% of its episodes reach the goal.
+    test: separately generated roads (seed 11) of three kinds, three each: multi-turn, single-turn, straight."""
     if split == "train":
-        ref = _winding_pieces(np.random.default_rng(7), 10 * LANE_ROUTE_M + 2 * RUN_OUT)
-        routes = []
-        for i in range(10):
-            s0 = LEAD_IN + i * LANE_ROUTE_M
-            piece = _cut(ref, s0 - LEAD_IN, s0 + LANE_ROUTE_M + RUN_OUT)
-            routes.append(build_route(f"lane-train-{i}", "reference", piece, 1, width, LEAD_IN, LEAD_IN + LANE_ROUTE_M))
+        rng = np.random.default_rng(7)
+        lengths = rng.uniform(*LANE_ROUTE_M, LANE_TRAIN_ROUTES)
+        ref = _winding_pieces(rng, float(lengths.sum()) + LANE_TRAIN_ROUTES * RUN_OUT + LEAD_IN,
+                              straight=(15, 40), radius=(60, 150), angle=(20, 50))
+        routes, s0 = [], LEAD_IN
+        for i, length in enumerate(lengths):  # consecutive pieces, each followed by a gap of RUN_OUT m
+            piece = _cut(ref, s0 - LEAD_IN, s0 + length + RUN_OUT)
+            routes.append(build_route(f"lane-train-{i}", "reference", piece, 1, width, LEAD_IN, LEAD_IN + length))
+            s0 += length + RUN_OUT
         return routes
     rng = np.random.default_rng(11)
-    total = LEAD_IN + LANE_ROUTE_M + RUN_OUT
     routes = []
-    for i in range(2):
-        multi = _winding_pieces(rng, total, straight=(8, 25), radius=(30, 70), angle=(30, 80))
-        routes.append(build_route(f"lane-test-multi-{i}", "multi-turn", _cut(multi, 0, total), 1, width, LEAD_IN, LEAD_IN + LANE_ROUTE_M))
-    for i in range(2):
-        r, a = rng.uniform(35, 60), math.radians(rng.uniform(70, 110))
-        sign = 1.0 if i == 0 else -1.0
-        arc = r * a
-        pre = rng.uniform(30, 50)
+    for i in range(LANE_TEST_PER_KIND):
+        length = rng.uniform(*LANE_ROUTE_M)
+        total = LEAD_IN + length + RUN_OUT
+        multi = _winding_pieces(rng, total, straight=(5, 15), radius=(25, 50), angle=(40, 80))
+        routes.append(build_route(f"lane-test-multi-{i}", "multi-turn", _cut(multi, 0, total), 1, width, LEAD_IN,
+                                  LEAD_IN + length))
+    for i in range(LANE_TEST_PER_KIND):
+        length = rng.uniform(*LANE_ROUTE_M)
+        total = LEAD_IN + length + RUN_OUT
+        r, a = rng.uniform(30, 45), math.radians(rng.uniform(60, 90))
+        pre = rng.uniform(5, 15)
+        arc = min(r * a, length - pre - 5)
+        sign = 1.0 if i % 2 == 0 else -1.0
         pieces = [(pre + LEAD_IN, 0.0), (arc, sign * r), (total - pre - LEAD_IN - arc, 0.0)]
-        routes.append(build_route(f"lane-test-single-{i}", "single-turn", pieces, 1, width, LEAD_IN, LEAD_IN + LANE_ROUTE_M))
-    for i in range(2):
-        routes.append(build_route(f"lane-test-straight-{i}", "straight", [(total, 0.0)], 1, width, LEAD_IN, LEAD_IN + LANE_ROUTE_M))
+        routes.append(build_route(f"lane-test-single-{i}", "single-turn", pieces, 1, width, LEAD_IN, LEAD_IN + length))
+    for i in range(LANE_TEST_PER_KIND):
+        length = rng.uniform(*LANE_ROUTE_M)
+        routes.append(build_route(f"lane-test-straight-{i}", "straight", [(LEAD_IN + length + RUN_OUT, 0.0)], 1, width,
+                                  LEAD_IN, LEAD_IN + length))
     return routes
 
 
@@ -677,6 +709,7 @@ def overtake_dense_terms(st: dict, cfg: EnvConfig) -> dict:
         "collision": -cfg.ot_collision * st["collision"],
         "lane_discipline": stay,
         "lane_centre": centre,
+        "time": -cfg.ot_time,
         "exceed": cfg.ot_exceed * st["exceed_new"],
         "overtake": cfg.ot_overtake * st["overtaken_new"],
     }
@@ -830,7 +863,8 @@ class DrivingEnv(gym.Env):
                   overtaken_new=overtaken_new)
         # termination (paper Sec. term-criteria)
         near_goal = np.linalg.norm(self.ego.position - self.goal_xy) < cfg.success_radius
-        success = near_goal and not collision and (route.lead is None or self.overtaken)
+        success = near_goal and not collision and (route.lead is None or self.overtaken
+                                                   or not cfg.ot_success_needs_overtake)
         self.stalled_s = self.stalled_s + self.dt if st["speed"] < cfg.stall_kmh / 3.6 else 0.0
         st["stalled_s"] = self.stalled_s
         reason = ("success" if success else "collision" if collision
@@ -975,6 +1009,12 @@ def scripted_overtake_action(info: dict, lane_width: float = 4.0, pull_out: floa
     gap = info["lead_gap"]
     target = lane_width if -pull_in < gap < pull_out else 0.0
     return scripted_lane_action(info, offset=info["spawn_offset"] - target)
+
+
+def scripted_follow_action(info: dict, keep: float = 12.0) -> int:
+    """Stay in the spawn lane behind the lead: lane keeping, throttle only while more than `keep` m behind."""
+    lane = scripted_lane_action(info, offset=info["spawn_offset"])
+    return lane if info["lead_gap"] > keep else controls_to_action(0, lane % 5)
 
 
 def scripted_action(task: str, info: dict) -> int:
@@ -1173,11 +1213,11 @@ class TwoHot:
         return -(self.encode(target.float()) * logits.float().log_softmax(-1)).sum(-1)
 
 
-def sample_index(probs: torch.Tensor) -> torch.Tensor:
-    """Categorical sample over the last axis by inverse CDF: one uniform per distribution, which is
-    several times cheaper on the CPU than torch.multinomial's exponential draws per class."""
+def sample_index(probs: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
+    """Categorical sample over the last axis by inverse CDF: one uniform per distribution (u, drawn here
+    unless given), which is several times cheaper on the CPU than torch.multinomial's draws per class."""
     probs = probs.float()  # a bf16 cumsum near 1 has steps of 0.004: it never draws a 0.1% class past the argmax
-    u = torch.rand(*probs.shape[:-1], 1, device=probs.device)
+    u = torch.rand(*probs.shape[:-1], 1, device=probs.device) if u is None else u
     return (probs.cumsum(-1) < u * probs.sum(-1, keepdim=True)).sum(-1).clamp(max=probs.shape[-1] - 1)
 
 
@@ -1269,10 +1309,10 @@ class RSSM(nn.Module):
         probs = raw.float().view(*raw.shape[:-1], self.stoch, self.classes).softmax(-1)
         return torch.log((1 - self.unimix) * probs + self.unimix / self.classes)
 
-    def sample(self, logits: torch.Tensor) -> torch.Tensor:
-        """One-hot sample with straight-through gradients: (N, S, K)."""
+    def sample(self, logits: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
+        """One-hot sample with straight-through gradients: (N, S, K); u (N, S, 1) fixes the uniforms."""
         probs = logits.exp()
-        onehot = F.one_hot(sample_index(probs), self.classes).to(probs.dtype)
+        onehot = F.one_hot(sample_index(probs, u), self.classes).to(probs.dtype)
         return onehot + probs - probs.detach()
 
     def initial(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1397,6 +1437,48 @@ def distill_losses(student: dict, teacher: dict, mask: torch.Tensor) -> dict:
     return {k: (v * mask).sum() / denom for k, v in per_step.items()}
 
 
+def huber(x: torch.Tensor, delta: float = 1.0) -> torch.Tensor:
+    a = x.abs()
+    return torch.where(a <= delta, 0.5 * x * x, delta * (a - 0.5 * delta))
+
+
+def shift_back(x: torch.Tensor, k: int) -> torch.Tensor:
+    """x[t + k] at t, zero for the last k steps: (T, ...) -> (T, ...)."""
+    return torch.cat([x[k:], torch.zeros_like(x[:k])]) if k else x
+
+
+def pair_target(t_reward: torch.Tensor, t_cont: torch.Tensor, phi_next: torch.Tensor, perm: torch.Tensor,
+                steps: int, gamma: float, alpha_r: float) -> torch.Tensor:
+    """The released code's multi-step bisimulation target between imagined states i and perm(i), from the
+    frozen teacher under the same actions: d_T = sum_k gamma^k prod_{m<=k} c_{t+m} (alpha_r |r^i_{t+k} -
+    r^j_{t+k}| + gamma |phi(h^i_{t+k+1}) - phi(h^j_{t+k+1})|). t_reward, t_cont: (H, N); phi_next: (H, N, P)."""
+    terms, conts = [], []
+    for k in range(steps):
+        d_r = (shift_back(t_reward, k) - shift_back(t_reward[:, perm], k)).abs()
+        d_phi = (shift_back(phi_next, k) - shift_back(phi_next[:, perm], k)).norm(dim=-1)
+        terms.append(gamma ** k * (alpha_r * d_r + gamma * d_phi))
+        conts.append(shift_back(t_cont, k))
+    mask = torch.cumprod(torch.stack(conts), 0)  # (K, H, N): the window stops at the teacher's first terminal
+    return (torch.stack(terms) * mask).sum(0)
+
+
+def code_distill_losses(s_reward: torch.Tensor, t_reward: torch.Tensor, s_prior: torch.Tensor, t_prior: torch.Tensor,
+                        s_deter: torch.Tensor, t_deter: torch.Tensor, pair_pred: torch.Tensor | None = None,
+                        pair_goal: torch.Tensor | None = None, pair_mask: torch.Tensor | None = None) -> dict:
+    """The released student's imagination terms (feezakk/dense-to-sparse, agent_student_bisim.py), on a
+    student rollout and a frozen-teacher rollout from the same starts under the same actions, each a
+    plain mean as there: imag_reward = MSE of the two reward heads' decoded values (the teacher's predicts
+    the *dense* reward); imag_next_kl = KL(teacher prior || student prior) at steps 1..H summed over the S
+    variables; imag_next_deter = MSE of the deter at 1..H, mean over elements; pair = Huber(pred - goal)
+    weighted by the teacher's continuation. Teacher tensors are detached here."""
+    out = {"imag_reward": (s_reward - t_reward.detach()).square().mean(),
+           "imag_next_kl": categorical_kl(t_prior.detach(), s_prior).mean(),
+           "imag_next_deter": (s_deter - t_deter.detach()).square().mean()}
+    if pair_pred is not None:
+        out["pair"] = (huber(pair_pred - pair_goal.detach()) * pair_mask).mean()
+    return out
+
+
 def check_finite(losses: dict, where: str) -> None:
     for k, v in losses.items():
         if not torch.isfinite(v).all():
@@ -1432,7 +1514,16 @@ class Agent(nn.Module):
         for conv in (self.wm.encoder, self.wm.decoder):  # oneDNN's fast conv layout
             conv.to(memory_format=torch.channels_last)
         self.twohot = TwoHot(m.bins, device=self.device)
-        self.opt_wm = torch.optim.Adam(self.wm.parameters(), lr=tr.wm_lr, eps=tr.wm_eps)
+        self.__dict__["last_imagined"] = None  # (start deter, start stoch, actions) of the last imagination
+        wm_params = list(self.wm.parameters())
+        if cfg.method_cfg.code_distill:  # the released code's phi head and its calibration, on the deter;
+            # made last so every other module starts from the same weights as sparse_d's under one seed
+            d = cfg.distill
+            self.pair_phi = mlp(m.deter, m.units, m.layers, d.pair_dim).to(self.device)
+            self.pair_calib = nn.Parameter(torch.tensor([1.0, 0.0], device=self.device))  # softplus scale, bias
+            self.register_buffer("pair_ema", torch.ones((), device=self.device))  # EMA of the target's batch mean
+            wm_params += list(self.pair_phi.parameters()) + [self.pair_calib]
+        self.opt_wm = torch.optim.Adam(wm_params, lr=tr.wm_lr, eps=tr.wm_eps)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=tr.ac_lr, eps=tr.ac_eps)
         self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=tr.ac_lr, eps=tr.ac_eps)
         self.__dict__["teacher"] = None  # a plain attribute: the teacher is never part of our state_dict
@@ -1573,7 +1664,9 @@ class Agent(nn.Module):
         tr = self.cfg.train
         start_w = (b["mask"] * (1 - b["is_terminal"].float())).flatten()  # no imagining past a terminal
         with torch.no_grad():
-            feats, acts = self.imagine(lat["deter"].flatten(0, 1).detach(), lat["stoch"].flatten(0, 1).detach())
+            start = (lat["deter"].flatten(0, 1).detach(), lat["stoch"].flatten(0, 1).detach())
+            feats, acts = self.imagine(*start)
+            self.__dict__["last_imagined"] = (*start, acts)
             tg = self.imagined_targets(feats, start_w)
             ret, value, scale = tg["ret"], tg["value"], tg["scale"]
             adv = (ret - value[:-1]) / scale
@@ -1628,6 +1721,64 @@ class Agent(nn.Module):
                 s.lerp_(p, tr.slow_rate)
         return logs
 
+    def _phi(self, deter: torch.Tensor) -> torch.Tensor:
+        z = self.pair_phi(deter).float()
+        return z / (z.norm(dim=-1, keepdim=True) + 1e-6)
+
+    def code_step(self, t_lat: dict, where: str = "") -> dict:
+        """sparse_d_code: the released code's second world-model step (its 'pcb_only' phase), after the
+        actor-critic step. From the imagination's start states (the student's posteriors, detached) the
+        student's RSSM is re-rolled with gradient under the actor's imagined actions (detached), and the
+        frozen teacher from its own posteriors of the same batch under the same actions. Gradients reach
+        the student's RSSM, reward head, phi head and calibration; never the actor or the teacher.
+        Departure: the kit's reward heads are two-hot, so their "mean" is the decoded value."""
+        d = self.cfg.distill
+        deter, stoch, acts = self.last_imagined
+        t_deter, t_stoch = t_lat["deter"].flatten(0, 1).detach(), t_lat["stoch"].flatten(0, 1).detach()
+        with self._autocast():
+            s_d, s_p, s_feat = [], [], [feat_of(deter, stoch)]
+            t_d, t_p, t_feat = [], [], [feat_of(t_deter, t_stoch)]
+            for a in F.one_hot(acts, 10).float():  # a_t, t = 0..H-1
+                # both rollouts share their sampling noise (common random numbers), so the terms measure the
+                # two models' difference, not sampling noise; the released code draws the two independently
+                u = torch.rand(*stoch.shape[:-1], 1, device=self.device)
+                deter, prior = self.wm.rssm.img_step(deter, stoch, a)
+                stoch = self.wm.rssm.sample(prior, u)
+                s_d.append(deter), s_p.append(prior), s_feat.append(feat_of(deter, stoch))
+                with torch.no_grad():
+                    t_deter, t_prior = self.teacher.wm.rssm.img_step(t_deter, t_stoch, a)
+                    t_stoch = self.teacher.wm.rssm.sample(t_prior, u)
+                    t_d.append(t_deter), t_p.append(t_prior), t_feat.append(feat_of(t_deter, t_stoch))
+            s_feat, t_feat = torch.stack(s_feat[:-1]), torch.stack(t_feat[:-1])  # states 0..H-1, as released
+            s_reward = self.twohot.decode(self.wm.reward(s_feat))
+            with torch.no_grad():
+                t_reward = self.twohot.decode(self.teacher.wm.reward(t_feat))  # the teacher's dense reward x100
+                t_cont = (self.teacher.wm.cont(t_feat).squeeze(-1).float() > 0).float()  # the mode
+            pair = {}
+            if d.pair:
+                s_now = s_feat[..., :self.cfg.model.deter]  # the student's deter at 0..H-1, (H, N, D)
+                perm = torch.randperm(s_now.shape[1], device=self.device)
+                phi = self._phi(s_now)
+                gap = (phi - phi[:, perm]).norm(dim=-1)  # (H, N)
+                with torch.no_grad():
+                    goal = pair_target(t_reward, t_cont, self._phi(torch.stack(t_d)), perm, d.pair_steps,
+                                       d.pair_gamma, d.pair_alpha_r)
+                    self.pair_ema.mul_(0.99).add_(0.01 * (goal * t_cont).sum() / (t_cont.sum() + 1e-6))
+                    goal = (goal / (self.pair_ema + 1e-6)).clamp(0.0, d.pair_clip)
+                pred = F.softplus(self.pair_calib[0]) * gap + self.pair_calib[1].clamp(min=0.0)
+                pair = {"pair_pred": pred, "pair_goal": goal, "pair_mask": t_cont}
+            terms = code_distill_losses(s_reward, t_reward, torch.stack(s_p), torch.stack(t_p),
+                                        torch.stack(s_d).float(), torch.stack(t_d).float(), **pair)
+        weight = {"imag_reward": d.imag_reward, "imag_next_kl": d.imag_next_kl, "imag_next_deter": d.imag_next_deter,
+                  "pair": d.pair}
+        loss = sum(weight[k] * v for k, v in terms.items())
+        check_finite({"code_distill": loss}, where)
+        self.opt_wm.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_([p for g in self.opt_wm.param_groups for p in g["params"]], self.cfg.train.wm_clip)
+        self.opt_wm.step()
+        return {f"distill/{k}": v.detach() for k, v in terms.items()}
+
     def update(self, seq: dict, weights: np.ndarray | None = None, where: str = "") -> tuple[dict, np.ndarray]:
         """One update of world model, actor and critic on a (B, T) batch; weights (B,) are importance
         weights of prioritised replay. Returns the logged scalars and each sequence's model loss."""
@@ -1635,6 +1786,10 @@ class Agent(nn.Module):
         w = None if weights is None else torch.as_tensor(weights, device=self.device)
         logs, lat, seq_loss, t_lat = self.wm_step(b, w, where)
         logs.update(self.ac_step(lat, b, t_lat, where))
+        d = self.cfg.distill
+        if self.cfg.method_cfg.code_distill and t_lat is not None and (d.imag_reward or d.imag_next_kl
+                                                                       or d.imag_next_deter or d.pair):
+            logs.update(self.code_step(t_lat, where))
         return {k: float(v) for k, v in logs.items()}, seq_loss.cpu().numpy()
 
 
@@ -1644,7 +1799,7 @@ class Agent(nn.Module):
 
 CKPT_FORMAT = 1
 RESUME_FREE_KEYS = {"out", "device", "teacher", "train.threads", "train.env_steps", "train.eval_every",
-                    "train.eval_episodes", "train.log_every", "train.ckpt_every"}
+                    "train.eval_episodes", "train.log_every", "train.ckpt_every", "train.ckpt_minutes"}
 # one task's reward knobs never touch the other task's runs, so resuming ignores them (and knobs added later)
 OTHER_TASK_KEYS = {
     "lane": {f"env.{f.name}" for f in dataclasses.fields(EnvConfig) if f.name.startswith(("ot_", "lead_"))},
@@ -1997,6 +2152,7 @@ OVERTAKE_METRICS = ("success", "overtaken", "exceed", "coll_per_km", "lane_inv_p
 METRIC_NAMES = {"success": "Success [%]", "overtaken": "Overtaken [%]", "exceed": "Exceed [%]",
                 "coll_per_km": "Coll./km", "lane_inv_per_km": "Lane inv./km", "off_centre": "Off-centre [m]"}
 METHOD_NAMES = {"dense": "Dense", "sparse": "Sparse", "sparse_her": "Sparse + HER", "sparse_d_her": "Sparse + D + HER",
+                "sparse_d_code": "Sparse + D (released code)",
                 "sparse_d": "Sparse + D (ours)", "sparse_init": "Sparse + teacher init", "sparse_pd": "Sparse + policy distill."}
 # The paper's Tables I-IV: PAPER[task][method][seen|unseen][metric] = (mean, std). Empty where not reported.
 _P = lambda *xs: tuple(zip(xs[0::2], xs[1::2]))
@@ -2278,7 +2434,7 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
     return summary
 
 
-MATRIX_METHODS = ("sparse", "sparse_her", "sparse_d", "sparse_d_her")
+MATRIX_METHODS = ("sparse", "sparse_her", "sparse_d", "sparse_d_her", "sparse_d_code")
 ABLATIONS = ("sparse_init", "sparse_pd")
 
 
@@ -2313,6 +2469,35 @@ def _time_steps(env, n: int, rng, act) -> float:
         if term or trunc:
             env.reset()
     return (time.perf_counter() - t) / n
+
+
+def explore(tasks=TASKS, episodes: int = 300, seed: int = 0) -> dict:
+    """How often a uniformly random driver (the prefill policy) meets the sparse goal: whether a sparse
+    student can learn at all. Per task and split: success %, distance driven, episode length, terminations."""
+    out = {"policy": "uniform over the 10 actions (the prefill policy is the same)", "episodes": episodes,
+           "seed": seed, "tasks": {}}
+    for task in tasks:
+        for split in SPLITS:
+            env, rng = make_env(task, split, "sparse"), np.random.default_rng(seed)
+            eps = [run_episode(env, lambda o, i: int(rng.integers(10)), seed=seed * 1_000_003 + e) for e in range(episodes)]
+            dist = np.array([sum(i["distance"] for i in ep["infos"][1:]) for ep in eps])
+            steps = np.array([len(ep["infos"]) - 1 for ep in eps])
+            reasons: dict[str, int] = {}
+            for ep in eps:
+                reasons[ep["termination"] or "truncated"] = reasons.get(ep["termination"] or "truncated", 0) + 1
+            row = {"success": 100.0 * float(np.mean([ep["success"] for ep in eps])),
+                   "distance_m": {"mean": round(float(dist.mean()), 1), "p90": round(float(np.percentile(dist, 90)), 1),
+                                  "max": round(float(dist.max()), 1)},
+                   "steps": {"mean": round(float(steps.mean()), 1), "p90": float(np.percentile(steps, 90))},
+                   "terminations": dict(sorted(reasons.items())),
+                   "route_length_m": round(float(np.mean([r.length for r in env.routes])), 1)}
+            if task == "overtake":
+                row["overtaken"] = 100.0 * float(np.mean([ep["infos"][-1]["overtaken"] for ep in eps]))
+                row["exceed"] = 100.0 * float(np.mean([ep["infos"][-1]["exceed"] for ep in eps]))
+            out["tasks"].setdefault(task, {})[split] = row
+            print(f"explore {task}/{split}: success {row['success']:.1f}% over {episodes} episodes, "
+                  f"distance mean {row['distance_m']['mean']} m", file=sys.stderr)
+    return out
 
 
 def bench_env(steps: int = 2000, repeats: int = 3, size: int = 64) -> dict:
@@ -2395,7 +2580,8 @@ def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None
     steps = tr.batch_size * tr.seq_len
     return {"preset": preset, "overrides": overrides or [], "batch": f"{tr.batch_size}x{tr.seq_len}",
             "bev_size": cfg.env.bev_size, "deter": cfg.model.deter, "stoch": f"{cfg.model.stoch}x{cfg.model.classes}",
-            "cnn_depth": cfg.model.cnn_depth, "units": cfg.model.units, "horizon": tr.horizon, "bf16": tr.bf16,
+            "cnn_depth": cfg.model.cnn_depth, "units": cfg.model.units, "horizon": tr.horizon, "bf16": agent.bf16,
+            "bf16_setting": tr.bf16,
             "replay_capacity": tr.replay_capacity, "wm_updates_per_s": round(1 / t_wm, 3),
             "imagine_per_s": round(1 / t_im, 3), "imagined_states_per_s": round(n_start * tr.horizon / t_im, 1),
             "ac_updates_per_s": round(1 / t_ac, 3), "full_update_s": round(t_full, 4),
@@ -2410,7 +2596,8 @@ REFERENCE_SIZES = ["train.batch_size=16", "train.seq_len=32", "model.deter=256",
 
 def bench_agent(preset: str = "cpu") -> list[dict]:
     """Each preset in its own process, so each peak RSS is its own. The paper preset only if asked."""
-    runs = [("smoke", None), ("cpu", None), ("cpu", REFERENCE_SIZES), ("cpu", REFERENCE_SIZES + ["train.bf16=false"])]
+    runs = [("smoke", None), ("cpu", None), ("cpu", REFERENCE_SIZES), ("cpu", REFERENCE_SIZES + ["train.bf16=false"]),
+            ("cpu", REFERENCE_SIZES + ["train.bf16=true"])]
     if preset == "paper":
         runs.append(("paper", None))
     out = []
@@ -2424,12 +2611,47 @@ def bench_agent(preset: str = "cpu") -> list[dict]:
     return out
 
 
+def bench_collect(preset: str = "cpu", n_envs=(1, 8, 16), rounds: int = 60) -> list[dict]:
+    """Collection cost per env step: N lane envs stepped in one process with one batched policy forward
+    (Agent.act) per round, at the preset's network sizes; median of 3 repeats."""
+    cfg = load_config(preset, "lane", "dense")
+    torch.set_num_threads(cfg.train.threads)
+    torch.manual_seed(0)
+    agent = Agent(cfg)
+    out = []
+    for n in n_envs:
+        envs = [make_env("lane", bev_size=cfg.env.bev_size) for _ in range(n)]
+        obs = [e.reset(seed=i)[0] for i, e in enumerate(envs)]
+        state, first = None, np.ones(n, bool)
+
+        def collect():
+            nonlocal state, first, obs
+            for _ in range(rounds):
+                acts, state = agent.act(stack_obs(obs), state, first)
+                first = np.zeros(n, bool)
+                for k, e in enumerate(envs):
+                    o, _, term, trunc, _ = e.step(int(acts[k]))
+                    if term or trunc:
+                        o, _ = e.reset()
+                        first[k] = True
+                    obs[k] = o
+        t = _median_time(collect, 3)
+        out.append({"envs": n, "ms_per_env_step": round(1e3 * t / (rounds * n), 3),
+                    "env_steps_per_s": round(rounds * n / t, 1)})
+        print(f"bench collect {preset}: {n} envs, {out[-1]['ms_per_env_step']} ms per env step", file=sys.stderr)
+    return out
+
+
 def machine_info() -> dict:
     import platform
     import torch
+    model = next((l.split(":", 1)[1].strip() for l in Path("/proc/cpuinfo").read_text().splitlines()
+                  if l.startswith("model name")), "") if Path("/proc/cpuinfo").exists() else ""
     return {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "torch": torch.__version__,
-            "torch_threads": torch.get_num_threads(), "date": time.strftime("%Y-%m-%d")}
+            "processor": platform.processor() or platform.machine(), "cpu_model": model,
+            "cpu_bf16_flags": sorted(cpu_flags() & set(BF16_CPU_FLAGS)), "torch": torch.__version__,
+            "torch_capability": torch.backends.cpu.get_cpu_capability(), "torch_threads": torch.get_num_threads(),
+            "date": time.strftime("%Y-%m-%d")}
 
 
 def render_strip(task: str, split: str, route: int = 0, n_frames: int = 8, seed: int = 0, scale: int = 2,
@@ -2454,18 +2676,19 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-STAGES = ("teacher", "student", "eval", "report", "matrix", "render", "bench")
+STAGES = ("teacher", "student", "eval", "report", "matrix", "render", "bench", "explore")
 STUDENT_METHODS = tuple(m for m in METHODS if m != "dense")
 
 
 def parse_args(argv=None):
     p = _Parser(description="rpwd: reward-privileged world-model distillation on highway-env")
     p.add_argument("--stage", default="teacher", choices=STAGES)
-    p.add_argument("--task", default="lane", choices=TASKS)
+    p.add_argument("--task", default=None, choices=TASKS, help="default lane (explore: both)")
     p.add_argument("--method", default=None, help=f"student method: {', '.join(STUDENT_METHODS)} (default sparse_d)")
     p.add_argument("--split", default=None, choices=SPLITS + ("both",), help="render: train; eval: both")
     p.add_argument("--run", default=None, help="eval: the run directory")
-    p.add_argument("--episodes", type=int, default=None, help="eval: episodes per split (default: every route once)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="eval: episodes per split (default: every route once); explore: per task and split (300)")
     p.add_argument("--video", action="store_true", help="eval: also write an MP4 of BEV frames beside reconstructions")
     p.add_argument("--runs", default="runs", help="report: root of the run directories")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="matrix: seeds")
@@ -2490,6 +2713,8 @@ def config_from_args(args, method: str) -> Config:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.stage != "explore" and args.task is None:
+        args.task = "lane"
     argv_list = list(argv) if argv is not None else sys.argv[1:]
     try:
         if args.stage == "teacher":
@@ -2525,14 +2750,24 @@ def main(argv=None) -> int:
             path.parent.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(path), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
             print(f"wrote {path}")
+        elif args.stage == "explore":
+            res = explore((args.task,) if args.task else TASKS, episodes=args.episodes or 300, seed=args.seed)
+            res = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(), **res}
+            path = resolve(args.out or "results") / "explore.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(res, indent=2))
+            print(json.dumps(res["tasks"], indent=2))
+            print(f"wrote {path}")
         elif args.stage == "bench":
             cfg = config_from_args(args, "dense")
             result = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(),
-                      "env": bench_env(size=cfg.env.bev_size), "agent": bench_agent(args.preset)}
+                      "precision": precision_info(cfg.train.bf16, cfg.device),
+                      "env": bench_env(size=cfg.env.bev_size), "collect": bench_collect(args.preset),
+                      "agent": bench_agent(args.preset)}
             path = resolve(cfg.out) / "bench" / "bench.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(result, indent=2))
-            print(json.dumps({k: result[k] for k in ("env", "agent")}, indent=2))
+            print(json.dumps({k: result[k] for k in ("precision", "env", "collect", "agent")}, indent=2))
             print(f"wrote {path}")
     except RpwdError as e:
         sys.stderr.write(f"rpwd: error: {e}\n")

@@ -375,7 +375,8 @@ def test_bad_env_input_names_the_choices():
 def test_route_table_documents_every_route():
     rows = rpwd.route_table()
     assert {(r["task"], r["split"]) for r in rows} == {(t, s) for t in rpwd.TASKS for s in rpwd.SPLITS}
-    assert all(r["length_m"] > 100 for r in rows)
+    assert all(50 <= r["length_m"] <= 75 for r in rows if r["task"] == "lane")
+    assert all(r["length_m"] > 100 for r in rows if r["task"] == "overtake")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -559,8 +560,8 @@ def _teacher_and_student(method="sparse_d", same=True):
     teacher = rpwd.Agent(tcfg)
     torch.manual_seed(1)
     student = rpwd.Agent(scfg)
-    if same:
-        student.load_state_dict(teacher.state_dict())
+    if same:  # (sparse_d_code's phi head has no counterpart in the teacher)
+        student.load_state_dict(teacher.state_dict(), strict=False)
     teacher.eval()
     for p in teacher.parameters():
         p.requires_grad_(False)
@@ -621,7 +622,8 @@ def test_her_replay_yields_k_plus_one_sequences_per_draw():
 def test_method_table_is_complete_and_matches_configs():
     blocks = rpwd.read_blocks()
     assert set(blocks["methods"]) == set(rpwd.METHODS)
-    assert set(rpwd.STUDENT_METHODS) == {"sparse", "sparse_her", "sparse_d", "sparse_d_her", "sparse_init", "sparse_pd"}
+    assert set(rpwd.STUDENT_METHODS) == {"sparse", "sparse_her", "sparse_d", "sparse_d_her", "sparse_d_code", "sparse_init",
+                                         "sparse_pd"}
     for name, row in rpwd.METHODS.items():
         cfg = rpwd.load_config("smoke", "lane", name)
         assert cfg.method_cfg == row
@@ -737,7 +739,8 @@ def test_every_student_method_runs(smoke_teacher, method):
         assert {"distill/post_deter", "distill/post_stoch", "distill/prior_deter", "distill/prior_stoch"} <= logged
     if rpwd.METHODS[method].policy_distill:
         assert "distill/policy" in logged
-    assert not any(k.startswith("distill/") for k in logged) or method in ("sparse_d", "sparse_d_her", "sparse_pd")
+    assert not any(k.startswith("distill/") for k in logged) or method in ("sparse_d", "sparse_d_her", "sparse_d_code",
+                                                                            "sparse_pd")
 
 
 def test_overtake_teacher_and_student_smoke(tmp_path):
@@ -866,3 +869,304 @@ def test_notebook_runs_top_to_bottom(tmp_path, monkeypatch):
     NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
     images = sum(1 for c in nb.cells if c.cell_type == "code" for o in c.outputs if "image/png" in o.get("data", {}))
     assert images >= 5
+
+
+# ----------------------------------------------------------------------------------------------------
+# Tasks a sparse student can meet: route lengths, overtake success, exploration
+# ----------------------------------------------------------------------------------------------------
+
+
+def test_lane_routes_have_the_authors_goal_distances():
+    train, test = rpwd.make_routes("lane", "train"), rpwd.make_routes("lane", "test")
+    assert len(train) >= 10 and len(test) >= 9
+    assert all(50.0 <= r.length <= 75.0 for r in train + test)
+    kinds = [r.kind for r in test]
+    assert all(kinds.count(k) >= 3 for k in ("multi-turn", "single-turn", "straight"))
+    assert all(r.curvature_stats()["turns"] >= 2 for r in test if r.kind == "multi-turn")
+
+
+def test_overtake_success_without_and_with_the_overtake():
+    for split in rpwd.SPLITS:
+        env = rpwd.make_env("overtake", split, "sparse")
+        follow = rpwd.run_episode(env, lambda o, i: rpwd.scripted_follow_action(i), route=0, seed=0)
+        last = follow["infos"][-1]
+        assert follow["success"] and not last["overtaken"] and not last["exceed"] and follow["return"] == 1.0
+        assert last["lead_gap"] > 0  # it is still behind the lead at the goal
+        full = rpwd.run_episode(env, lambda o, i: rpwd.scripted_overtake_action(i), route=0, seed=0)
+        assert full["success"] and full["infos"][-1]["overtaken"]
+        assert len(full["infos"]) < 0.7 * len(follow["infos"])  # passing is faster: gamma^T prefers it
+        assert len(follow["infos"]) < env.cfg.max_steps  # following still fits in the time limit
+
+
+def test_stricter_overtake_success_knob():
+    env = rpwd.make_env("overtake", "train", "sparse", ot_success_needs_overtake=True)
+    follow = rpwd.run_episode(env, lambda o, i: rpwd.scripted_follow_action(i), route=0, seed=0)
+    assert not follow["success"] and follow["termination"] == "past_goal" and follow["return"] == 0.0
+    full = rpwd.run_episode(env, lambda o, i: rpwd.scripted_overtake_action(i), route=0, seed=0)
+    assert full["success"] and full["return"] == 1.0
+
+
+def test_dense_overtake_reward_pays_passing_clearly_more_than_following():
+    for split in rpwd.SPLITS:
+        env = rpwd.make_env("overtake", split, "dense")
+        for r in range(len(env.routes)):
+            full = rpwd.run_episode(env, lambda o, i: rpwd.scripted_overtake_action(i), route=r, seed=0)["return"]
+            follow = rpwd.run_episode(env, lambda o, i: rpwd.scripted_follow_action(i), route=r, seed=0)["return"]
+            assert full > 1.3 * follow and follow > 0
+
+
+def test_scripted_controllers_solve_both_splits_of_both_tasks():
+    for task in rpwd.TASKS:
+        for split in rpwd.SPLITS:
+            assert _success_rate(task, split, lambda o, i: rpwd.scripted_action(task, i), seeds=2) >= 0.8
+
+
+def test_explore_stage_writes_random_policy_statistics(tmp_path):
+    r = cli("--stage", "explore", "--episodes", "4", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr[-2000:]
+    ex = json.loads((tmp_path / "explore.json").read_text())
+    assert ex["command"].startswith("python rpwd.py --stage explore") and ex["episodes"] == 4
+    for task in rpwd.TASKS:
+        for split in rpwd.SPLITS:
+            row = ex["tasks"][task][split]
+            assert 0.0 <= row["success"] <= 100.0 and sum(row["terminations"].values()) == 4
+            assert row["distance_m"]["max"] >= row["distance_m"]["p90"] >= 0 and row["steps"]["mean"] > 0
+    assert "overtaken" in ex["tasks"]["overtake"]["train"]
+
+
+# ----------------------------------------------------------------------------------------------------
+# Float32 distribution maths under bf16 autocast
+# ----------------------------------------------------------------------------------------------------
+
+
+def _peaked_actor(cfg, hot=4, logit=20.0):
+    """A smoke agent whose actor puts 99% (plus the 1% unimix floor) on one action whatever the state."""
+    torch.manual_seed(0)
+    agent = rpwd.Agent(cfg)
+    head = agent.actor.net[-1]
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias.zero_()
+        head.bias[hot] = logit
+    return agent
+
+
+def test_bf16_sampling_keeps_the_float32_action_frequencies():
+    cfg = smoke_cfg(train__bf16="true", train__horizon=4)
+    agent = _peaked_actor(cfg, hot=4)
+    assert agent.bf16
+    n = 25_000
+    deter, stoch = agent.wm.rssm.initial(n)
+    with torch.no_grad(), agent._autocast():
+        probs = agent.actor(rpwd.feat_of(deter[:1], stoch[:1])).exp()[0]
+        torch.manual_seed(1)
+        _, acts = agent.imagine(deter, stoch)
+    assert probs.dtype == torch.float32
+    freq = torch.bincount(acts.flatten(), minlength=10).double() / acts.numel()
+    p = probs.double()
+    sigma = (p * (1 - p) / acts.numel()).sqrt()
+    assert torch.all((freq - p).abs() < 5 * sigma + 1e-6), (freq, p)
+    assert freq[3] > 0 and freq[9] > 0  # classes on both sides of the argmax are drawn
+
+
+def test_imagined_discount_stays_float32_under_bf16():
+    cfg = smoke_cfg(train__bf16="true")
+    torch.manual_seed(0)
+    agent = rpwd.Agent(cfg)
+    with torch.no_grad():
+        agent.wm.cont[-1].weight.zero_()
+        agent.wm.cont[-1].bias.fill_(30.0)  # P(continue) = 1 - 1e-13
+    feats = torch.randn(6, 5, agent.wm.feat_dim)
+    with torch.no_grad(), agent._autocast():
+        tg = agent.imagined_targets(feats, torch.ones(5))
+    for k in ("reward", "disc", "value", "ret", "weight"):
+        assert tg[k].dtype == torch.float32, k
+    assert torch.allclose(tg["disc"], torch.full_like(tg["disc"], 0.997), rtol=0, atol=1e-7)
+    assert torch.allclose(tg["weight"][-1], torch.full((5,), 0.997 ** 4), rtol=1e-6)
+
+
+def test_two_hot_round_trips_in_float32_under_autocast():
+    th = rpwd.TwoHot(255)
+    x = torch.tensor([-731.3, -2.71, 0.0, 0.37, 12.5, 333.0, 9876.5])
+    logits = torch.log(th.encode(x) + 1e-30)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        back = th.decode(logits)
+        low = logits.to(torch.bfloat16)  # a head's bf16 output: the maths after it must still be float32
+        dec, ref = th.decode(low), rpwd.symexp((low.float().softmax(-1) * th.bins).sum(-1))
+        loss = th.loss(low, x)
+    assert back.dtype == dec.dtype == loss.dtype == torch.float32
+    assert torch.allclose(back, x, rtol=1e-4, atol=1e-5)
+    assert torch.allclose(dec, ref, rtol=1e-6, atol=1e-6)
+
+
+def test_initial_stochastic_state_is_the_one_hot_prior_mode():
+    cfg = smoke_cfg()
+    torch.manual_seed(0)
+    rssm = rpwd.Agent(cfg).wm.rssm
+    deter, stoch = rssm.initial(3)
+    mode = rssm.logits(rssm.prior_net(deter)).argmax(-1)
+    assert torch.equal(stoch, torch.nn.functional.one_hot(mode, cfg.model.classes).float())
+    assert not stoch.requires_grad
+
+
+# ----------------------------------------------------------------------------------------------------
+# Precision auto-detection, batched collection, time-based checkpoints
+# ----------------------------------------------------------------------------------------------------
+
+
+def test_precision_auto_detection(monkeypatch):
+    monkeypatch.setattr(rpwd, "cpu_flags", lambda: {"avx512f", "avx2"})
+    assert rpwd.use_bf16("auto") is False and rpwd.use_bf16("true") is True
+    assert rpwd.precision_info("auto")["bf16"] is False
+    for flag in ("amx_bf16", "avx512_bf16"):
+        monkeypatch.setattr(rpwd, "cpu_flags", lambda f=flag: {"avx512f", f})
+        assert rpwd.use_bf16("auto") is True and rpwd.use_bf16("false") is False
+        assert rpwd.precision_info("auto")["cpu_bf16_flags"] == [flag]
+    assert rpwd.Agent(smoke_cfg(train__bf16="auto")).bf16 is True
+    with pytest.raises(rpwd.RpwdError, match="auto, true, false"):
+        rpwd.load_config("smoke", overrides=["train.bf16=sometimes"])
+    assert rpwd.load_config("smoke", overrides=["train.bf16=true"]).train.bf16 == "true"
+
+
+def _streams(replay):
+    return [{k: v[s * replay.cap: s * replay.cap + int(replay.sizes[s])] for k, v in replay.data.items()}
+            for s in range(replay.streams)]
+
+
+def test_batched_collection_fills_one_well_formed_stream_per_env(tmp_path):
+    runs = []
+    for name in ("a", "b"):
+        cfg = smoke_cfg(tmp_path / name, train__envs=3, train__env_steps=360, train__prefill=120,
+                        train__eval_every=10_000, train__log_every=120)
+        rd = rpwd.train(cfg)
+        ck = rpwd.load_checkpoint(rd / "checkpoint.pt")
+        replay = rpwd.Replay(cfg.train.replay_capacity, (3, 64, 64), 0, streams=3)
+        replay.load_state_dict(ck["replay"])
+        rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
+        runs.append((replay, [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]))
+    replay = runs[0][0]
+    assert ck["state"]["step"] == 360 and sum(replay.sizes) >= 360 + 3
+    for st in _streams(replay):
+        assert st["is_first"][0] and len(st["is_first"]) >= 120
+        ends = np.flatnonzero(st["is_terminal"])
+        assert all(st["is_first"][e + 1] for e in ends if e + 1 < len(st["is_first"]))  # a new episode follows
+        assert not (st["is_first"] & st["is_terminal"]).any() and st["action"][st["is_first"]].max() == 0
+        steps = np.flatnonzero(~st["is_first"])
+        moved = np.linalg.norm(np.diff(st["achieved_goal"], axis=0), axis=-1)[steps[1:] - 1]
+        assert moved.max() < 2.0  # consecutive steps of one env, never a jump to another env's car
+    for k in replay.data:
+        assert np.array_equal(runs[0][0].data[k], runs[1][0].data[k]), k  # same seed, same frames
+    assert runs[0][1] == runs[1][1]  # and the same losses
+
+
+def test_resume_from_a_time_based_checkpoint(tmp_path):
+    args = [sys.executable, str(ROOT / "rpwd.py"), "--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path),
+            "--set", "train.env_steps=800", "train.ckpt_every=1000000", "train.ckpt_minutes=0.002"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+    ck = tmp_path / "lane" / "dense" / "seed0" / "checkpoint.pt"
+    import time
+    t0 = time.time()
+    while not ck.exists() and time.time() - t0 < 120:
+        time.sleep(0.1)
+    time.sleep(2.0)
+    proc.kill()
+    proc.wait()
+    state = torch.load(ck, map_location="cpu", weights_only=True)["state"]
+    assert 0 < state["step"] < 800 and state["updates"] < 1000000 and not state["finished"]
+    r = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0 and f"at env step {state['step']}," in r.stdout, r.stderr[-2000:]
+
+
+# ----------------------------------------------------------------------------------------------------
+# The released code's distillation (sparse_d_code)
+# ----------------------------------------------------------------------------------------------------
+
+
+def _code_setup(same: bool, **weights):
+    """Teacher and sparse_d_code student on one batch, with the student's latents, the teacher's latents
+    and one imagination from the student's posteriors (what code_step reads)."""
+    seq, _ = _batch(smoke_cfg())
+    teacher, student = _teacher_and_student("sparse_d_code", same=same)
+    for k, v in weights.items():
+        setattr(student.cfg.distill, k, v)
+    b = student.to_tensors(seq)
+    torch.manual_seed(5)
+    lat = student.observe(b, prior_deter=True)
+    torch.manual_seed(5)
+    t_lat = teacher.observe(b, prior_deter=True)
+    student.actor_critic_loss({k: v.detach() for k, v in lat.items()}, b)
+    return teacher, student, b, t_lat
+
+
+def test_code_distill_terms_vanish_for_the_teachers_weights():
+    for same in (True, False):
+        teacher, student, b, t_lat = _code_setup(same)
+        if not same:
+            with torch.no_grad():  # fresh reward heads are zero-initialised: give the teacher's an opinion
+                teacher.wm.reward[-1].bias.normal_()
+        logs = student.code_step(t_lat)
+        for k in ("imag_reward", "imag_next_kl", "imag_next_deter"):
+            assert (float(logs[f"distill/{k}"]) == 0.0) == same, (same, k, logs)
+        assert float(logs["distill/pair"]) >= 0.0  # a metric-learning loss, not an alignment: not 0 at equal weights
+    pred = torch.rand(4, 6)
+    zero = rpwd.code_distill_losses(*(torch.ones(3, 2),) * 2, *(torch.zeros(3, 2, 4, 5).log_softmax(-1),) * 2,
+                                    *(torch.ones(3, 2, 7),) * 2, pred, pred, torch.ones(4, 6))
+    assert all(float(v) == 0.0 for v in zero.values())
+
+
+def test_code_distill_no_gradient_reaches_the_teacher_or_the_actor():
+    teacher, student, b, t_lat = _code_setup(False)
+    with torch.no_grad():  # a teacher reward head that predicts something, so the reward term has a gradient
+        teacher.wm.reward[-1].bias.normal_()
+    before = {k: v.clone() for k, v in teacher.state_dict().items()}
+    actor = {k: v.clone() for k, v in student.actor.state_dict().items()}
+    phi = [p.clone() for p in student.pair_phi.parameters()]
+    reward = [p.clone() for p in student.wm.reward.parameters()]
+    student.code_step(t_lat)
+    assert all(p.grad is None for p in teacher.parameters())
+    assert all(torch.equal(before[k], v) for k, v in teacher.state_dict().items())
+    assert all(p.grad is None for p in student.actor.parameters())
+    assert all(torch.equal(actor[k], v) for k, v in student.actor.state_dict().items())
+    assert any(not torch.equal(a, p) for a, p in zip(phi, student.pair_phi.parameters()))  # phi head learns
+    assert any(not torch.equal(a, p) for a, p in zip(reward, student.wm.reward.parameters()))  # so does the reward head
+
+
+def test_code_distill_with_zero_weights_is_sparse_d():
+    seq, _ = _batch(smoke_cfg())
+    out = {}
+    for method in ("sparse_d", "sparse_d_code"):
+        teacher, student = _teacher_and_student(method, same=False)
+        for k in ("imag_reward", "imag_next_kl", "imag_next_deter", "pair"):
+            setattr(student.cfg.distill, k, 0.0)
+        torch.manual_seed(3)
+        logs, _ = student.update(seq)
+        out[method] = (logs, {k: v.clone() for k, v in student.wm.state_dict().items()})
+    assert out["sparse_d"][0] == out["sparse_d_code"][0]  # the same world-model (and every other) loss
+    assert all(torch.equal(v, out["sparse_d_code"][1][k]) for k, v in out["sparse_d"][1].items())
+
+
+def test_code_distill_reward_term_pulls_the_reward_head_to_the_teachers():
+    teacher, student, b, t_lat = _code_setup(False, imag_next_kl=0.0, imag_next_deter=0.0, pair=0.0)
+    with torch.no_grad():  # a teacher whose reward head predicts a large dense reward everywhere
+        teacher.wm.reward[-1].bias.copy_(torch.log(student.twohot.encode(torch.tensor(50.0)) + 1e-9))
+    student.opt_wm = torch.optim.Adam(student.opt_wm.param_groups[0]["params"], lr=3e-3)
+    first = float(student.code_step(t_lat)["distill/imag_reward"])
+    for _ in range(30):
+        last = float(student.code_step(t_lat)["distill/imag_reward"])
+    assert last < 0.2 * first
+
+
+def test_sparse_d_code_is_a_matrix_method_and_trains_on_smoke(smoke_teacher, tmp_path):
+    assert "sparse_d_code" in rpwd.METHODS and "sparse_d_code" in rpwd.MATRIX_METHODS
+    r = cli("--stage", "student", "--method", "sparse_d_code", "--preset", "smoke", "--out", str(smoke_teacher))
+    assert r.returncode == 0, r.stderr[-2000:]  # trains, or says it already has (the parametrised test above)
+    rd = smoke_teacher / "lane" / "sparse_d_code" / "seed0"
+    rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
+    logged = set().union(*rows)
+    assert {"distill/imag_reward", "distill/imag_next_kl", "distill/imag_next_deter", "distill/pair",
+            "distill/post_deter"} <= logged
+    r = cli("--stage", "teacher", "--task", "overtake", "--preset", "smoke", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = cli("--stage", "student", "--method", "sparse_d_code", "--task", "overtake", "--preset", "smoke",
+            "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr[-2000:]
