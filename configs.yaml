@@ -22,7 +22,7 @@ presets:
   cpu:
     model: {cnn_depth: 16, deter: 256, stoch: 16, classes: 16, hidden: 256, units: 256, layers: 2}
     # (lrs above the paper's 1e-4 / 3e-5: with those the actor was still near-uniform after 650 updates)
-    train: {env_steps: 50000, prefill: 2000, envs: 8, batch_size: 16, seq_len: 16, train_ratio: 4.5, replay_capacity: 50000,
+    train: {env_steps: 30000, prefill: 2000, envs: 8, batch_size: 16, seq_len: 16, train_ratio: 8, replay_capacity: 30000,
             wm_lr: 3.0e-4, ac_lr: 1.0e-4, eval_every: 5000, eval_episodes: 12, log_every: 1000}
   # the paper's Tables wm-arch and ac-train, for a GPU
   paper:

@@ -9,9 +9,13 @@ Copy-paste commands (from the repository root):
 
     pip install -r requirements.txt
     python -m pytest -q test_rpwd.py
+    python rpwd.py --stage teacher                              # dense-reward lane teacher (cpu preset)
+    python rpwd.py --stage student --method sparse_d            # the paper's student, from that teacher
+    python rpwd.py --stage eval --run runs/lane/sparse_d/seed0  # seen + unseen routes -> eval.json
+    python rpwd.py --stage explore                              # how often a random driver meets the goal
     python rpwd.py --stage render --task lane --split train     # a PNG strip of BEV frames
-    python rpwd.py --stage bench                                # env steps/s vs highway-env racetrack-v0
-    python rpwd.py --stage teacher                              # dense-reward teacher (cpu preset)
+    python rpwd.py --stage bench                                # env, collection and update speed, peak RSS
+    python rpwd.py --stage notebook                             # tutorial.ipynb with its outputs
 
 Glossary
     BEV      ego-centred, heading-up top-down semantic image, uint8 (3, H, W), Cityscapes palette.
@@ -26,7 +30,11 @@ Glossary
     post     the posterior q(z_t | h_t, o_t), which sees the observation.
     prior    the prior p(z_t | h_t), the dynamics' prediction without the observation.
 
-Sections, in run order: config -> env (roads, BEV renderer, rewards, HER) -> bench/render -> main().
+    phi      sparse_d_code only: the released code's bisimulation head on the deter (the pair term).
+    bf16     bfloat16 autocast of matmuls and convs; "auto" uses it only on CPUs with AMX/AVX512-BF16 units.
+
+Sections, in run order: config -> env (roads, BEV renderer, rewards, HER) -> replay -> networks -> losses ->
+agent -> training -> evaluation/report/matrix -> bench/explore/render/notebook -> main().
 """
 from __future__ import annotations
 
@@ -226,6 +234,7 @@ class DistillConfig:
 class HerConfig:
     k: int = 4  # relabelled copies per sampled sequence
     horizon: int = 5  # future window; 0 means any later step of the episode (authors' code)
+    min_goal_dist: float = 0.0  # relabel only with goals at least this far (m) from the start step; 0: paper's HER
 
 
 @dataclass
@@ -949,11 +958,15 @@ gym.register("rpwd/Overtake-v0", entry_point=DrivingEnv, kwargs={"task": "overta
 
 
 def her_relabel(seq: dict, k: int = 4, horizon: int | None = 5, rng: np.random.Generator | None = None,
-                success_radius: float = 2.0, success_reward: float = 1.0, collision_penalty: float = 0.0) -> list[dict]:
+                success_radius: float = 2.0, success_reward: float = 1.0, collision_penalty: float = 0.0,
+                min_goal_dist: float = 0.0) -> list[dict]:
     """Return [seq, copy_1, ..., copy_k]. Each copy takes one desired goal g = achieved_goal[t'] with t'
     strictly after a random step t0 of the same episode and at most `horizon` steps later (None: any
     later step, the authors' variant). Reward is recomputed by the sparse success test (|achieved - g| <
     radius); the first relabelled success is terminal and `mask` is 0 after it and outside g's episode.
+    min_goal_dist > 0 draws g only among later steps at least that far from achieved_goal[t0] (the farthest
+    one when none is). Each copy's `her_free` says whether its success came for free: g within the success
+    radius of where the car already was at t0 (a car standing still meets every such goal at once).
 
     seq: arrays over time T with achieved_goal (T, 2), desired_goal (T, 2), reward (T,), is_terminal (T,),
     is_first (T,), mask (T,), heading (T,) and observation keys (goal (T, 2) is rewritten to match)."""
@@ -971,6 +984,10 @@ def her_relabel(seq: dict, k: int = 4, horizon: int | None = 5, rng: np.random.G
         last = int(t_idx[same].max())
         hi = last if horizon is None else min(last, t0 + horizon)
         tg = int(rng.integers(t0 + 1, hi + 1)) if hi > t0 else t0
+        if min_goal_dist > 0 and hi > t0:
+            far = np.linalg.norm(achieved[t0 + 1:hi + 1] - achieved[t0], axis=-1)
+            ok = np.flatnonzero(far >= min_goal_dist)
+            tg = t0 + 1 + (int(rng.choice(ok)) if len(ok) else int(far.argmax()))
         g = achieved[tg]
         hit = same & (np.linalg.norm(achieved - g, axis=-1) < success_radius) & ~seq["is_first"].astype(bool)
         t_s = int(np.flatnonzero(hit)[0]) if hit.any() else tg
@@ -989,6 +1006,7 @@ def her_relabel(seq: dict, k: int = 4, horizon: int | None = 5, rng: np.random.G
         copy["mask"] = (np.asarray(seq["mask"]) * (same & (t_idx <= t_s))).astype(np.asarray(seq["mask"]).dtype)
         if "goal" in seq:
             copy["goal"] = goal_obs(g, achieved, np.asarray(seq["heading"]))
+        copy["her_free"] = bool(np.linalg.norm(achieved[t0] - g) < success_radius)
         out.append(copy)
     return out
 
@@ -1158,16 +1176,20 @@ class Replay:
         self.rng.bit_generator.state = sd["rng"]
 
 
-def her_batch(seq: dict, k: int, horizon: int | None, rng, env_cfg: EnvConfig) -> dict:
+def her_batch(seq: dict, k: int, horizon: int | None, rng, env_cfg: EnvConfig,
+              min_goal_dist: float = 0.0) -> tuple[dict, float]:
     """(B, T) batch -> (B * (k + 1), T): every sequence followed by its k relabelled copies. Rewards stay
-    in env units, like the replay's (the loss applies train.reward_scale)."""
+    in env units, like the replay's (the loss applies train.reward_scale). Also returns the fraction of the
+    copies whose success came for free (her_relabel's `her_free`)."""
     rows = []
     for b in range(len(seq["reward"])):
         one = {key: v[b] for key, v in seq.items()}
         one["is_terminal"] = one["is_terminal"].astype(np.float32)
         rows += her_relabel(one, k=k, horizon=horizon, rng=rng, success_radius=env_cfg.success_radius,
-                            success_reward=env_cfg.success_reward, collision_penalty=env_cfg.collision_penalty)
-    return {key: np.stack([np.asarray(r[key]) for r in rows]) for key in seq}
+                            success_reward=env_cfg.success_reward, collision_penalty=env_cfg.collision_penalty,
+                            min_goal_dist=min_goal_dist)
+    free = [r["her_free"] for r in rows if "her_free" in r]
+    return {key: np.stack([np.asarray(r[key]) for r in rows]) for key in seq}, float(np.mean(free)) if free else 0.0
 
 
 # =====================================================================================================
@@ -1321,42 +1343,49 @@ class RSSM(nn.Module):
         stoch = F.one_hot(self.logits(self.prior_net(deter)).argmax(-1), self.classes).float()
         return deter, stoch
 
+    def deter_step(self, deter, stoch, action) -> torch.Tensor:
+        """h_t = f(h_{t-1}, z_{t-1}, a_{t-1})."""
+        return self.gru(self.img_in(torch.cat([stoch.flatten(-2), action], -1)), deter)
+
     def img_step(self, deter, stoch, action) -> tuple[torch.Tensor, torch.Tensor]:
         """(h_{t-1}, z_{t-1}, a_{t-1}) -> (h_t, prior log-probs of z_t)."""
-        x = self.img_in(torch.cat([stoch.flatten(-2), action], -1))
-        deter = self.gru(x, deter)
+        deter = self.deter_step(deter, stoch, action)
         return deter, self.logits(self.prior_net(deter))
 
     def observe(self, embed, action, is_first, prior_deter: bool = False) -> dict:
         """Filter a (B, T) batch. action[:, t] is a_{t-1} (one-hot), zero where is_first.
         Returns per step: deter (B, T, D), stoch (B, T, S, K), post and prior log-probs (B, T, S, K),
         and with prior_deter=True the one-step open-loop deter f(h_{t-1}, mode(prior_{t-1}), a_{t-1}),
-        the prior path's deterministic state, which the distillation loss aligns."""
+        the prior path's deterministic state, which the distillation loss aligns.
+        Only h_t and the posterior sample must run step by step; the prior and the open-loop deter depend
+        on the h sequence alone, so they run batched over all B * T steps after the loop (measured: TBD)."""
         B, T = embed.shape[:2]
         init_d, init_s = self.initial(B)
         deter, stoch = init_d, init_s
-        prior_stoch = init_s
-        out = {k: [] for k in ("deter", "stoch", "post", "prior", "prior_deter")}
+        first = is_first.float().unsqueeze(-1)  # (B, T, 1)
+        out = {k: [] for k in ("deter", "stoch", "post")}
         for t in range(T):
-            first = is_first[:, t].float().unsqueeze(-1)
-            keep = 1 - first
-            deter = keep * deter + first * init_d
-            stoch = keep.unsqueeze(-1) * stoch + first.unsqueeze(-1) * init_s
-            a = action[:, t] * keep
-            if prior_deter:
-                prior_stoch = keep.unsqueeze(-1) * prior_stoch + first.unsqueeze(-1) * init_s
-                d_open = self.gru(self.img_in(torch.cat([prior_stoch.flatten(-2), a], -1)), deter)
-                out["prior_deter"].append(torch.where(first.bool(), init_d, d_open))
-            deter, prior = self.img_step(deter, stoch, a)
+            keep = 1 - first[:, t]
+            deter = keep * deter + first[:, t] * init_d
+            stoch = keep.unsqueeze(-1) * stoch + first[:, t].unsqueeze(-1) * init_s
+            deter = self.deter_step(deter, stoch, action[:, t] * keep)
             post = self.logits(self.post_net(torch.cat([deter, embed[:, t]], -1)))
             stoch = self.sample(post)
-            if prior_deter:
-                prior_stoch = F.one_hot(prior.argmax(-1), self.classes).float()
-            for k, v in (("deter", deter), ("stoch", stoch), ("post", post), ("prior", prior)):
+            for k, v in (("deter", deter), ("stoch", stoch), ("post", post)):
                 out[k].append(v)
-        res = {k: torch.stack(v, 1) for k, v in out.items() if v}
+        res = {k: torch.stack(v, 1) for k, v in out.items()}
+        res["prior"] = self.logits(self.prior_net(res["deter"]))  # p(z_t | h_t), (B, T, S, K)
         if not prior_deter:
             res["prior_deter"] = res["deter"]
+            return res
+        # h_{t-1} and mode(p(z_{t-1} | h_{t-1})), restarted from the initial state where an episode begins
+        d_prev = torch.cat([init_d.unsqueeze(1), res["deter"][:, :-1]], 1)
+        z_prev = F.one_hot(res["prior"][:, :-1].argmax(-1), self.classes).float()
+        z_prev = torch.cat([init_s.unsqueeze(1), z_prev], 1)
+        d_prev = (1 - first) * d_prev + first * init_d.unsqueeze(1)
+        z_prev = (1 - first).unsqueeze(-1) * z_prev + first.unsqueeze(-1) * init_s.unsqueeze(1)
+        d_open = self.deter_step(d_prev.flatten(0, 1), z_prev.flatten(0, 1), (action * (1 - first)).flatten(0, 1))
+        res["prior_deter"] = torch.where(first.bool(), init_d.unsqueeze(1), d_open.view(B, T, -1))
         return res
 
 
@@ -1886,6 +1915,7 @@ class Progress:
         self.tty = sys.stderr.isatty()
         self.phase, self.last_print = "prefill", 0.0
         self.t0, self.step0, self.upd0 = time.time(), start, 0
+        self.run = (self.t0, start)  # the closing line reports the whole run's rate
 
     def start_phase(self, phase: str, step: int, updates: int) -> None:
         self.phase, self.t0, self.step0, self.upd0 = phase, time.time(), step, updates
@@ -1897,6 +1927,9 @@ class Progress:
             return
         self.last_print = now
         sps, ups = (step - self.step0) / max(el, 1e-9), (updates - self.upd0) / max(el, 1e-9)
+        if force:
+            sps = (step - self.run[1]) / max(now - self.run[0], 1e-9)
+            ups = (updates - u0) / max(now - self.run[0], 1e-9)
         todo, what = (self.prefill - step, "prefill ETA") if self.phase == "prefill" else (self.total - step, "ETA")
         eta = todo / sps if sps > 0 else float("inf")
         eta_s = what + (" ?" if not math.isfinite(eta) else f" {int(eta // 60)}m{int(eta % 60):02d}s")
@@ -2101,10 +2134,12 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         while st["credit"] >= 1.0:
             seq, starts, weights = replay.sample(base_batch, tr.seq_len)
             if mc.her:
-                seq = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env)
+                seq, free = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env, cfg.her.min_goal_dist)
                 weights = np.repeat(weights, k_plus_1)
             logs, seq_loss = agent.update(seq, weights if tr.prioritized else None,
                                           where=f"update {st['updates'] + 1} of {ckpt_path.parent}")
+            if mc.her:
+                logs["her/free"] = free  # relabelled successes a car standing still would also get
             replay.update_priorities(starts, seq_loss[::k_plus_1])
             st["credit"] -= 1.0
             st["updates"] += 1
@@ -2185,22 +2220,31 @@ def load_agent(run: str | Path) -> tuple[Agent, Config, dict]:
     return agent, cfg, ck
 
 
-def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = None, seed: int = 0) -> dict:
-    """Greedy episodes over every route of the split(s) (episodes=None: each route once); writes
-    run_dir/eval.json with per-route and aggregate metrics."""
+EVAL_PER_ROUTE = 5  # episodes per route and policy mode; the spawn jitter (0.3 m, 0.015 rad) differs in each
+
+
+def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = None, seed: int = 0,
+             per_route: int = EVAL_PER_ROUTE) -> dict:
+    """Episodes over every route of the split(s), each route `per_route` times (or `episodes` in all),
+    with the greedy policy (the paper's metrics, `aggregate`) and again with the sampled policy (its
+    success is `aggregate.sampled_success`: a near-uniform actor's greedy action is one arbitrary fixed
+    action, its samples are not); writes run_dir/eval.json with per-route and aggregate metrics."""
     check_choice("split", split, SPLITS + ("both",))
     rd = resolve(run_dir)
     agent, cfg, ck = load_agent(rd)
     torch.manual_seed(seed)
     result = {"run": str(rd), "task": cfg.task, "method": cfg.method, "seed": cfg.seed, "env_steps": ck["state"]["step"],
-              "finished": ck["state"]["finished"], "eval_seed": seed, "splits": {}}
+              "finished": ck["state"]["finished"], "eval_seed": seed, "per_route": per_route, "splits": {}}
     for sp in (SPLITS if split == "both" else (split,)):
-        eps = policy_episodes(agent, cfg, sp, episodes, seed=seed)
+        n = episodes if episodes is not None else per_route * len(make_routes(cfg.task, sp, cfg.env.lane_width))
+        eps = policy_episodes(agent, cfg, sp, n, seed=seed)
+        sampled = policy_episodes(agent, cfg, sp, n, seed=seed, greedy=False)
         routes = {}
         for e in eps:
             routes.setdefault(e["route"], []).append(e)
-        result["splits"][sp] = {"aggregate": aggregate(eps), "routes": {r: aggregate(v) for r, v in routes.items()},
-                                "episodes": eps}
+        agg = {**aggregate(eps), "sampled_success": aggregate(sampled)["success"]}
+        result["splits"][sp] = {"aggregate": agg, "routes": {r: aggregate(v) for r, v in routes.items()},
+                                "episodes": eps, "sampled_episodes": sampled}
     (rd / "eval.json").write_text(json.dumps(result, indent=2))
     return result
 
@@ -2336,6 +2380,14 @@ def markdown_tables(summary: dict) -> str:
             cells = [f"{_cell(kit.get(s), k, digits[k])} \\| {_cell(paper.get(s), k, digits[k])}" for s, k in cols]
             out.append(f"| {METHOD_NAMES[m]} | {n[m]} | " + " | ".join(cells) + " |")
         out.append("")
+    out += ["### Greedy and sampled-policy success (kit only; the paper reports neither split of this)\n",
+            "| Task | Method | seeds | greedy seen | sampled seen | greedy unseen | sampled unseen |", "|---|---|---|---|---|---|---|"]
+    for task, methods in summary.items():
+        for m in (m for m in METHOD_NAMES if m in methods):
+            sp = methods[m]
+            out.append(f"| {task} | {METHOD_NAMES[m]} | {sp.get('unseen', {}).get('n_seeds', 0)} | " + " | ".join(
+                _cell(sp.get(s), k, 2) for s in ("seen", "unseen") for k in ("success", "sampled_success")) + " |")
+    out.append("")
     return "\n".join(out)
 
 
@@ -2500,6 +2552,28 @@ def explore(tasks=TASKS, episodes: int = 300, seed: int = 0) -> dict:
     return out
 
 
+def tasks_markdown(ex: dict) -> str:
+    """results/tasks.md: every route (rpwd.route_table) and the random driver's statistics (explore)."""
+    out = ["### Routes (`rpwd.route_table()`)\n",
+           "| task | split | route | kind | length m | turns | total turning deg | tightest radius m | lead gap m | lead speed m/s |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in route_table():
+        f = lambda k: "–" if r.get(k) is None else r[k]
+        out.append(f"| {r['task']} | {r['split']} | {r['route']} | {r['kind']} | {r['length_m']} | {r['turns']} | "
+                   f"{r['turning_deg']} | {f('min_radius_m')} | {f('lead_gap_m')} | {f('lead_speed_ms')} |")
+    out += [f"\n### A uniformly random driver (`{ex.get('command', 'rpwd.explore()')}`)\n",
+            f"{ex['episodes']} episodes per task and split; {ex['policy']}.\n",
+            "| task | split | success % | distance m: mean / p90 / max | steps: mean | terminations |",
+            "|---|---|---|---|---|---|"]
+    for task, splits in ex["tasks"].items():
+        for split, row in splits.items():
+            d = row["distance_m"]
+            ends = ", ".join(f"{k} {v}" for k, v in row["terminations"].items())
+            out.append(f"| {task} | {SPLIT_NAMES[split]} | {row['success']:.1f} | {d['mean']} / {d['p90']} / {d['max']} | "
+                       f"{row['steps']['mean']} | {ends} |")
+    return "\n".join(out) + "\n"
+
+
 def bench_env(steps: int = 2000, repeats: int = 3, size: int = 64) -> dict:
     """Env steps/s (sim + BEV) of both tasks, side by side with highway-env racetrack-v0 rendering a
     GrayscaleObservation of the same size, interleaved over repeats; medians reported."""
@@ -2654,6 +2728,20 @@ def machine_info() -> dict:
             "date": time.strftime("%Y-%m-%d")}
 
 
+def run_notebook(path: str | Path = ROOT / "tutorial.ipynb", timeout: int = 7200) -> Path:
+    """Execute the tutorial top to bottom at the cpu preset and write its outputs into the file, so a
+    reader sees the plots without running anything. Runs under runs/ are reused; missing ones train."""
+    import nbformat
+    from nbclient import NotebookClient
+    path = resolve(path)
+    nb = nbformat.read(path, as_version=4)
+    for key in ("RPWD_SMOKE", "RPWD_OUT"):  # the kernel inherits the environment: no smoke outputs
+        os.environ.pop(key, None)
+    NotebookClient(nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+    nbformat.write(nb, path)
+    return path
+
+
 def render_strip(task: str, split: str, route: int = 0, n_frames: int = 8, seed: int = 0, scale: int = 2,
                  **overrides) -> np.ndarray:
     """A scripted episode's BEV frames, evenly spaced, side by side: (H*scale, n*(W*scale+2), 3) RGB."""
@@ -2676,7 +2764,7 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-STAGES = ("teacher", "student", "eval", "report", "matrix", "render", "bench", "explore")
+STAGES = ("teacher", "student", "eval", "report", "matrix", "render", "bench", "explore", "notebook")
 STUDENT_METHODS = tuple(m for m in METHODS if m != "dense")
 
 
@@ -2688,7 +2776,7 @@ def parse_args(argv=None):
     p.add_argument("--split", default=None, choices=SPLITS + ("both",), help="render: train; eval: both")
     p.add_argument("--run", default=None, help="eval: the run directory")
     p.add_argument("--episodes", type=int, default=None,
-                   help="eval: episodes per split (default: every route once); explore: per task and split (300)")
+                   help="eval: episodes per split (default: every route 5 times); explore: per task and split (300)")
     p.add_argument("--video", action="store_true", help="eval: also write an MP4 of BEV frames beside reconstructions")
     p.add_argument("--runs", default="runs", help="report: root of the run directories")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="matrix: seeds")
@@ -2731,7 +2819,8 @@ def main(argv=None) -> int:
             res = evaluate(args.run, split=args.split or "both", episodes=args.episodes, seed=args.seed)
             for sp, block in res["splits"].items():
                 agg = block["aggregate"]
-                print(f"{sp}: " + ", ".join(f"{k} {agg[k]:.3g}" for k in OVERTAKE_METRICS if k in agg))
+                print(f"{sp} ({agg['episodes']} episodes): " + ", ".join(f"{k} {agg[k]:.3g}" for k in
+                                                                       OVERTAKE_METRICS + ("sampled_success",) if k in agg))
             if args.video:
                 print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
             print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")
@@ -2750,14 +2839,17 @@ def main(argv=None) -> int:
             path.parent.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(path), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
             print(f"wrote {path}")
+        elif args.stage == "notebook":
+            print(f"wrote the outputs of {run_notebook()}")
         elif args.stage == "explore":
             res = explore((args.task,) if args.task else TASKS, episodes=args.episodes or 300, seed=args.seed)
             res = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(), **res}
             path = resolve(args.out or "results") / "explore.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(res, indent=2))
+            (path.parent / "tasks.md").write_text(tasks_markdown(res))
             print(json.dumps(res["tasks"], indent=2))
-            print(f"wrote {path}")
+            print(f"wrote {path} and {path.parent / 'tasks.md'}")
         elif args.stage == "bench":
             cfg = config_from_args(args, "dense")
             result = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(),

@@ -608,7 +608,8 @@ def test_no_gradient_reaches_the_teacher_and_terms_scale_with_weights():
 def test_her_replay_yields_k_plus_one_sequences_per_draw():
     cfg = smoke_cfg(method="sparse_her")
     seq, _ = _batch(cfg, B=3, T=8)
-    out = rpwd.her_batch(seq, k=4, horizon=5, rng=np.random.default_rng(0), env_cfg=cfg.env)
+    out, free = rpwd.her_batch(seq, k=4, horizon=5, rng=np.random.default_rng(0), env_cfg=cfg.env)
+    assert 0.0 <= free <= 1.0
     assert out["reward"].shape == (15, 8)
     for i in range(3):
         assert np.array_equal(out["bev"][5 * i], seq["bev"][i]) and np.array_equal(out["reward"][5 * i], seq["reward"][i])
@@ -664,7 +665,7 @@ def _fake_run(root, task, method, seed, success_seen, success_unseen):
     rd = root / task / method / f"seed{seed}"
     rd.mkdir(parents=True)
     block = lambda s: {"aggregate": {"episodes": 4, "success": s, "coll_per_km": s / 10, "lane_inv_per_km": 1.0,
-                                     "off_centre": 0.1, "km": 1.0}}
+                                     "off_centre": 0.1, "km": 1.0, "sampled_success": s / 2}}
     (rd / "eval.json").write_text(json.dumps({"task": task, "method": method, "seed": seed,
                                               "splits": {"train": block(success_seen), "test": block(success_unseen)}}))
     (rd / "metrics.jsonl").write_text("\n".join(json.dumps({"step": s, "wall_s": 6.0 * s * (seed + 1),
@@ -690,6 +691,7 @@ def test_report_aggregates_across_seeds(tmp_path):
     assert not list((tmp_path / "results" / "runs").rglob("checkpoint.pt"))
     # training wall clock: the last wall_s per run; sparse_d ran 1200 s and 2400 s -> 30 ± 10 min, 3 runs 1.33 h
     assert "| lane | Sparse + D (ours) | 2 | 30.0 ± 10.0 | 1.00 |" in md and "All 3 runs: 1.33 h" in md
+    assert "| lane | Sparse + D (ours) | 2 | 90.00 ± 10.00 | 45.00 ± 5.00 | 50.00 ± 10.00 | 25.00 ± 5.00 |" in md
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -749,19 +751,24 @@ def test_overtake_teacher_and_student_smoke(tmp_path):
         assert r.returncode == 0, r.stderr[-2000:]
 
 
+def _kill_after_first_checkpoint(args: list, ck: Path, wait: float) -> dict:
+    """Start a training CLI, SIGKILL it `wait` s after its first checkpoint appears; the checkpoint's state."""
+    import time
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+    t0 = time.time()
+    while not ck.exists() and time.time() - t0 < 120:
+        time.sleep(0.1)
+    time.sleep(wait)
+    proc.kill()  # SIGKILL: no handler runs
+    proc.wait()
+    return torch.load(ck, map_location="cpu", weights_only=True)["state"]
+
+
 def test_resume_after_kill(tmp_path):
     args = [sys.executable, str(ROOT / "rpwd.py"), "--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path),
             "--set", "train.env_steps=2000", "train.ckpt_every=5"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
     ck = tmp_path / "lane" / "dense" / "seed0" / "checkpoint.pt"
-    import time
-    t0 = time.time()
-    while not ck.exists() and time.time() - t0 < 120:
-        time.sleep(0.2)
-    time.sleep(1.0)
-    proc.kill()  # SIGKILL: no handler runs
-    proc.wait()
-    step = torch.load(ck, map_location="cpu", weights_only=True)["state"]["step"]
+    step = _kill_after_first_checkpoint(args, ck, 1.0)["step"]
     assert 0 < step < 2000
     r = subprocess.run(args[:-2] + ["train.env_steps=400", "train.ckpt_every=5"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -842,6 +849,12 @@ def test_eval_stage_and_video(smoke_teacher):
         assert {"success", "coll_per_km", "lane_inv_per_km", "off_centre"} <= set(block["aggregate"])
         assert block["routes"]
     assert list(rd.glob("video_*.mp4"))
+    ev = rpwd.evaluate(rd, split="train", per_route=2)  # the default: every route several times, two policies
+    block = ev["splits"]["train"]
+    n_routes = len(rpwd.make_routes("lane", "train"))
+    assert block["aggregate"]["episodes"] == len(block["sampled_episodes"]) == 2 * n_routes
+    assert all(r["episodes"] == 2 for r in block["routes"].values()) and len(block["routes"]) == n_routes
+    assert 0.0 <= block["aggregate"]["sampled_success"] <= 100.0
 
 
 def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
@@ -864,11 +877,23 @@ def test_notebook_runs_top_to_bottom(tmp_path, monkeypatch):
     monkeypatch.setenv("RPWD_SMOKE", "1")
     monkeypatch.setenv("RPWD_OUT", str(tmp_path))
     nb = nbformat.read(ROOT / "tutorial.ipynb", as_version=4)
-    assert (ROOT / "tutorial.ipynb").stat().st_size < 2_000_000
-    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")  # committed without outputs
+    for c in nb.cells:  # a copy, run in smoke mode: the committed cpu-preset outputs are never overwritten
+        if c.cell_type == "code":
+            c.outputs, c.execution_count = [], None
     NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
     images = sum(1 for c in nb.cells if c.cell_type == "code" for o in c.outputs if "image/png" in o.get("data", {}))
-    assert images >= 5
+    assert images >= 6
+
+
+def test_committed_notebook_shows_its_outputs():
+    import nbformat
+    path = ROOT / "tutorial.ipynb"
+    nb = nbformat.read(path, as_version=4)
+    assert path.stat().st_size <= 2_000_000
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 6
+    assert not any("smoke" in "".join(o.get("text", "")) for o in outputs)  # cpu-preset outputs, not smoke ones
+    assert not any(o.get("output_type") == "error" for o in outputs)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -932,6 +957,8 @@ def test_explore_stage_writes_random_policy_statistics(tmp_path):
             assert 0.0 <= row["success"] <= 100.0 and sum(row["terminations"].values()) == 4
             assert row["distance_m"]["max"] >= row["distance_m"]["p90"] >= 0 and row["steps"]["mean"] > 0
     assert "overtaken" in ex["tasks"]["overtake"]["train"]
+    md = (tmp_path / "tasks.md").read_text()
+    assert "| lane | train | lane-train-0 |" in md and "| overtake | unseen |" in md
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -1062,16 +1089,8 @@ def test_batched_collection_fills_one_well_formed_stream_per_env(tmp_path):
 def test_resume_from_a_time_based_checkpoint(tmp_path):
     args = [sys.executable, str(ROOT / "rpwd.py"), "--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path),
             "--set", "train.env_steps=800", "train.ckpt_every=1000000", "train.ckpt_minutes=0.002"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
     ck = tmp_path / "lane" / "dense" / "seed0" / "checkpoint.pt"
-    import time
-    t0 = time.time()
-    while not ck.exists() and time.time() - t0 < 120:
-        time.sleep(0.1)
-    time.sleep(2.0)
-    proc.kill()
-    proc.wait()
-    state = torch.load(ck, map_location="cpu", weights_only=True)["state"]
+    state = _kill_after_first_checkpoint(args, ck, 2.0)  # never an update-count checkpoint: only the clock's
     assert 0 < state["step"] < 800 and state["updates"] < 1000000 and not state["finished"]
     r = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert r.returncode == 0 and f"at env step {state['step']}," in r.stdout, r.stderr[-2000:]
@@ -1170,3 +1189,21 @@ def test_sparse_d_code_is_a_matrix_method_and_trains_on_smoke(smoke_teacher, tmp
     r = cli("--stage", "student", "--method", "sparse_d_code", "--task", "overtake", "--preset", "smoke",
             "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_her_free_successes_and_the_minimum_goal_distance():
+    """A car that stands still for a while: every relabelled goal of the paper's HER lies within the success
+    radius there (free), and min_goal_dist draws goals from where it has driven instead."""
+    T = 20
+    x = np.concatenate([np.zeros(10), np.arange(1, 11) * 1.5])  # 10 steps still, then 1.5 m a step
+    seq = {"achieved_goal": np.stack([x, np.zeros(T)], -1), "desired_goal": np.tile([[99.0, 0.0]], (T, 1)),
+           "reward": np.zeros(T, np.float32), "is_terminal": np.zeros(T, np.float32), "is_first": np.eye(1, T, dtype=bool)[0],
+           "mask": np.ones(T, np.float32), "heading": np.zeros(T, np.float32)}
+    copies = rpwd.her_relabel(seq, k=200, horizon=5, rng=np.random.default_rng(0))[1:]
+    still = [c["her_free"] for c in copies if np.flatnonzero(c["reward"])[0] < 9]
+    assert still and all(still)
+    far = rpwd.her_relabel(seq, k=200, horizon=5, rng=np.random.default_rng(0), min_goal_dist=3.0)[1:]
+    for c in far:
+        g = c["desired_goal"][0]
+        assert not c["her_free"] or np.linalg.norm(np.diff(seq["achieved_goal"], axis=0), axis=-1).max() < 3.0
+    assert np.mean([c["her_free"] for c in far]) < np.mean([c["her_free"] for c in copies])
