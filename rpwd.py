@@ -1829,7 +1829,8 @@ class Agent(nn.Module):
 CKPT_FORMAT = 1
 RESUME_FREE_KEYS = {"out", "device", "teacher", "train.threads", "train.env_steps", "train.eval_every",
                     "train.eval_episodes", "train.log_every", "train.ckpt_every", "train.ckpt_minutes"}
-# one task's reward knobs never touch the other task's runs, so resuming ignores them (and knobs added later)
+# one task's reward knobs never touch the other task's runs, so resuming ignores them; so does a knob added to
+# the kit after the run was made, where it holds its default (the run behaved as that default)
 OTHER_TASK_KEYS = {
     "lane": {f"env.{f.name}" for f in dataclasses.fields(EnvConfig) if f.name.startswith(("ot_", "lead_"))},
     "overtake": {f"env.{f.name}" for f in dataclasses.fields(EnvConfig)
@@ -2049,7 +2050,9 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     if ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
         old, new = flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg))
-        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task])
+        added_at_default = {k for k, v in flatten(dataclasses.asdict(Config())).items() if k not in old and new.get(k) == v}
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)
+                      and k not in RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | added_at_default)
         if diff:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
                             f"use another --out or remove the run directory")
@@ -2314,12 +2317,17 @@ def plot_run(run_dir: str | Path) -> Path:
         axes[1, col].plot([r[x] / (60 if x == "wall_s" else 1) for r in ev], [r["eval/return"] for r in ev], marker="o", label="eval")
         axes[1, col].set(ylabel="episode return", xlabel="env steps" if x == "step" else "wall clock [min]")
     axes[1, 0].legend(fontsize=7)
-    if dist:  # the student's latent-alignment terms
-        for col, x in enumerate(("step", "wall_s")):
-            for k in ("post_deter", "post_stoch", "prior_deter", "prior_stoch"):
-                axes[2, col].plot([r[x] / (60 if x == "wall_s" else 1) for r in dist], [r["distill/" + k] for r in dist], label=k)
-            axes[2, col].set(yscale="log", ylabel="distillation term", xlabel="env steps" if x == "step" else "wall clock [min]")
-        axes[2, 0].legend(fontsize=7)
+    if dist:  # the student's latent-alignment terms; sparse_d_code's imagination terms beside them
+        code = [r for r in rows if "distill/imag_reward" in r]
+        align = ("post_deter", "post_stoch", "prior_deter", "prior_stoch")
+        right = ((code, ("imag_reward", "imag_next_kl", "imag_next_deter", "pair"), "step", "released code's terms")
+                 if code else (dist, align, "wall_s", "latent alignment"))
+        for ax, (src, keys, x, title) in zip(axes[2], [(dist, align, "step", "latent alignment"), right]):
+            for k in keys:
+                ax.plot([r[x] / (60 if x == "wall_s" else 1) for r in src], [r["distill/" + k] for r in src], label=k)
+            ax.set(yscale="log", ylabel="distillation term", title=title,
+                   xlabel="env steps" if x == "step" else "wall clock [min]")
+            ax.legend(fontsize=7)
     cfg = yaml.safe_load((rd / "config.yaml").read_text())
     fig.suptitle(f"{cfg['method']} on {cfg['task']} ({cfg['preset']} preset, seed {cfg['seed']})")
     fig.tight_layout()

@@ -3,6 +3,7 @@
 Run: python -m pytest -q test_rpwd.py
 """
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import yaml
 from gymnasium.utils.env_checker import check_env
 
 import rpwd
@@ -783,6 +785,22 @@ def test_resume_checks_only_the_knobs_that_touch_the_run(smoke_teacher):
     assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
     r = cli("--stage", "teacher", "--preset", "smoke", "--out", out, "--set", "env.lane_centre=3.0")
     assert r.returncode == 2 and "env.lane_centre" in r.stderr
+
+
+def test_resume_ignores_a_knob_added_later_at_its_default(smoke_teacher, tmp_path):
+    """A run made before a knob existed behaved as its default: resuming it is not refused over that knob."""
+    src = smoke_teacher / "lane" / "dense" / "seed0"
+    rd = tmp_path / "lane" / "dense" / "seed0"
+    shutil.copytree(src, rd)
+    ck = rpwd.load_checkpoint(rd / "checkpoint.pt")
+    old = yaml.safe_load(ck["config"])
+    del old["her"]["min_goal_dist"]
+    ck["config"] = yaml.safe_dump(old, sort_keys=False)
+    rpwd.save_checkpoint(rd / "checkpoint.pt", ck)
+    r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path))
+    assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
+    r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path), "--set", "her.min_goal_dist=2.0")
+    assert r.returncode == 2 and "her.min_goal_dist" in r.stderr
 
 
 def test_her_goal_stream_is_checkpointed(tmp_path):
