@@ -1358,7 +1358,9 @@ class RSSM(nn.Module):
         and with prior_deter=True the one-step open-loop deter f(h_{t-1}, mode(prior_{t-1}), a_{t-1}),
         the prior path's deterministic state, which the distillation loss aligns.
         Only h_t and the posterior sample must run step by step; the prior and the open-loop deter depend
-        on the h sequence alone, so they run batched over all B * T steps after the loop (measured: TBD)."""
+        on the h sequence alone, so they run batched over all B * T steps after the loop: T small MLP calls
+        become one (the same values as the step-by-step loop, checked when it was written; its speed gain
+        alone was not measured)."""
         B, T = embed.shape[:2]
         init_d, init_s = self.initial(B)
         deter, stoch = init_d, init_s
