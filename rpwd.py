@@ -1586,15 +1586,18 @@ class Agent(nn.Module):
         bev = torch.as_tensor(obs["bev"], device=self.device)
         vec = torch.as_tensor(np.concatenate([obs["flags"], obs["goal"]], -1), device=self.device)
         embed = self.encode(image_input(bev), vec)
-        init_d, init_s = self.wm.rssm.initial(n)
         if state is None:
-            deter, stoch, prev = init_d, init_s, torch.zeros(n, 10, device=self.device)
-        else:
+            deter, stoch = self.wm.rssm.initial(n)
+            prev = torch.zeros(n, 10, device=self.device)
+        elif np.any(first):  # the initial state costs a prior pass: only on steps where an episode starts
+            init_d, init_s = self.wm.rssm.initial(n)
             keep = torch.as_tensor(~np.asarray(first, bool), device=self.device).float().unsqueeze(-1)
             deter, stoch, prev = state
             deter = keep * deter + (1 - keep) * init_d
             stoch = keep.unsqueeze(-1) * stoch + (1 - keep).unsqueeze(-1) * init_s
             prev = prev * keep
+        else:
+            deter, stoch, prev = state
         deter, _ = self.wm.rssm.img_step(deter, stoch, prev)
         post = self.wm.rssm.logits(self.wm.rssm.post_net(torch.cat([deter, embed], -1)))
         stoch = self.wm.rssm.sample(post)
