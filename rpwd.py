@@ -1843,6 +1843,10 @@ OTHER_TASK_KEYS = {
 }
 
 
+# a dense-reward run never reads the sparse reward, so resuming a teacher ignores its knobs
+SPARSE_REWARD_KEYS = {"env.success_reward", "env.collision_penalty"}
+
+
 def flatten(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():
@@ -1882,6 +1886,16 @@ def load_checkpoint(path: Path) -> dict:
     return ck
 
 
+def load_weights(agent: "Agent", ck: dict, path: Path) -> None:
+    """agent.load_state_dict(ck["agent"]), with a one-line error where the checkpoint's tensors do not fit
+    (a checkpoint made by a version of the kit whose networks differ)."""
+    try:
+        agent.load_state_dict(ck["agent"])
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[1:2] or [str(e)]
+        raise RpwdError(f"{path} does not fit this version's networks ({first[0].strip()}); not loaded") from None
+
+
 def config_from_checkpoint(ck: dict) -> Config:
     return build_dataclass(Config, yaml.safe_load(ck["config"]))
 
@@ -1904,7 +1918,7 @@ def load_teacher(cfg: Config) -> Agent:
     if diff:
         raise RpwdError(f"teacher {path} has other latent sizes: {', '.join(diff)}")
     teacher = Agent(tcfg)
-    teacher.load_state_dict(ck["agent"])
+    load_weights(teacher, ck, path)
     teacher.eval()
     for p in teacher.parameters():
         p.requires_grad_(False)
@@ -2057,7 +2071,8 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         old, new = flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg))
         added_at_default = {k for k, v in flatten(dataclasses.asdict(Config())).items() if k not in old and new.get(k) == v}
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)
-                      and k not in RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | added_at_default)
+                      and k not in RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | added_at_default
+                      | (SPARSE_REWARD_KEYS if mc.reward == "dense" else set()))
         if diff:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
                             f"use another --out or remove the run directory")
@@ -2066,7 +2081,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             print(f"{label}: already finished at {st['step']} env steps; nothing to do ({rd})")
             return rd
         st["finished"] = False
-        agent.load_state_dict(ck["agent"])
+        load_weights(agent, ck, ckpt_path)
         for name in ("opt_wm", "opt_actor", "opt_critic"):
             getattr(agent, name).load_state_dict(ck[name])
         replay.load_state_dict(ck["replay"])
@@ -2167,7 +2182,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             log(row)
             sums, n_sums = {}, 0
         if crossed(tr.eval_every, before):
-            ev = aggregate(policy_episodes(agent, cfg, "train", tr.eval_episodes, seed=10_000 + st["step"]))
+            ev = aggregate(policy_episodes(agent, cfg, "train", tr.eval_episodes, seed=10_000 + st["step"], greedy=False))
             log({"step": st["step"], "updates": st["updates"], "wall_s": round(wall0 + time.time() - t_start, 1),
                  **{f"eval/{k}": v for k, v in ev.items()}})
             prog.start_phase(prog.phase, st["step"], st["updates"])  # the eval's time is not the phase's rate
@@ -2223,7 +2238,7 @@ def load_agent(run: str | Path) -> tuple[Agent, Config, dict]:
     cfg = config_from_checkpoint(ck)
     cfg.device = cfg.device if torch.cuda.is_available() else "cpu"  # a GPU run evaluates on a CPU too
     agent = Agent(cfg)
-    agent.load_state_dict(ck["agent"])
+    load_weights(agent, ck, resolve(run) / "checkpoint.pt")
     agent.eval()
     return agent, cfg, ck
 
@@ -2234,9 +2249,12 @@ EVAL_PER_ROUTE = 5  # episodes per route and policy mode; the spawn jitter (0.3 
 def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = None, seed: int = 0,
              per_route: int = EVAL_PER_ROUTE) -> dict:
     """Episodes over every route of the split(s), each route `per_route` times (or `episodes` in all),
-    with the greedy policy (the paper's metrics, `aggregate`) and again with the sampled policy (its
-    success is `aggregate.sampled_success`: a near-uniform actor's greedy action is one arbitrary fixed
-    action, its samples are not); writes run_dir/eval.json with per-route and aggregate metrics."""
+    with the sampled policy (the headline: the paper's metrics in `aggregate`, per route in `routes`) and
+    again with the greedy one (`aggregate.greedy_success`, episodes in `greedy_episodes`). The authors'
+    agent samples its actions in evaluation too (policy(mode="eval") -> .sample()), and the argmax of a
+    10-way joint action is often a zero-throttle action while most of the mass drives, so the greedy
+    numbers understate a trained actor and turn a near-uniform one into one arbitrary fixed action.
+    Writes run_dir/eval.json."""
     check_choice("split", split, SPLITS + ("both",))
     rd = resolve(run_dir)
     agent, cfg, ck = load_agent(rd)
@@ -2245,14 +2263,14 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
               "finished": ck["state"]["finished"], "eval_seed": seed, "per_route": per_route, "splits": {}}
     for sp in (SPLITS if split == "both" else (split,)):
         n = episodes if episodes is not None else per_route * len(make_routes(cfg.task, sp, cfg.env.lane_width))
-        eps = policy_episodes(agent, cfg, sp, n, seed=seed)
-        sampled = policy_episodes(agent, cfg, sp, n, seed=seed, greedy=False)
+        eps = policy_episodes(agent, cfg, sp, n, seed=seed, greedy=False)
+        greedy = policy_episodes(agent, cfg, sp, n, seed=seed, greedy=True)
         routes = {}
         for e in eps:
             routes.setdefault(e["route"], []).append(e)
-        agg = {**aggregate(eps), "sampled_success": aggregate(sampled)["success"]}
+        agg = {**aggregate(eps), "greedy_success": aggregate(greedy)["success"]}
         result["splits"][sp] = {"aggregate": agg, "routes": {r: aggregate(v) for r, v in routes.items()},
-                                "episodes": eps, "sampled_episodes": sampled}
+                                "episodes": eps, "greedy_episodes": greedy}
     (rd / "eval.json").write_text(json.dumps(result, indent=2))
     return result
 
@@ -2393,13 +2411,13 @@ def markdown_tables(summary: dict) -> str:
             cells = [f"{_cell(kit.get(s), k, digits[k])} \\| {_cell(paper.get(s), k, digits[k])}" for s, k in cols]
             out.append(f"| {METHOD_NAMES[m]} | {n[m]} | " + " | ".join(cells) + " |")
         out.append("")
-    out += ["### Greedy and sampled-policy success (kit only; the paper reports neither split of this)\n",
-            "| Task | Method | seeds | greedy seen | sampled seen | greedy unseen | sampled unseen |", "|---|---|---|---|---|---|---|"]
+    out += ["### Sampled and greedy-policy success (kit only; the tables above are the sampled policy's)\n",
+            "| Task | Method | seeds | sampled seen | greedy seen | sampled unseen | greedy unseen |", "|---|---|---|---|---|---|---|"]
     for task, methods in summary.items():
         for m in (m for m in METHOD_NAMES if m in methods):
             sp = methods[m]
             out.append(f"| {task} | {METHOD_NAMES[m]} | {sp.get('unseen', {}).get('n_seeds', 0)} | " + " | ".join(
-                _cell(sp.get(s), k, 2) for s in ("seen", "unseen") for k in ("success", "sampled_success")) + " |")
+                _cell(sp.get(s), k, 2) for s in ("seen", "unseen") for k in ("success", "greedy_success")) + " |")
     out.append("")
     return "\n".join(out)
 
@@ -2475,6 +2493,36 @@ def plot_report(runs: Path, summary: dict, out: Path) -> list[Path]:
     return paths
 
 
+def plot_headline(summary: dict, out: Path) -> Path:
+    """out/headline.png: success on seen and unseen routes per method (mean and std over seeds, the number
+    of seeds under each bar), one panel per task, with the paper's numbers as black ticks."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    tasks = [t for t in TASKS if t in summary]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        methods = [m for m in METHOD_NAMES if m in summary[task]]
+        x = np.arange(len(methods))
+        for j, sp in enumerate(("seen", "unseen")):
+            cells = [summary[task][m].get(sp, {}) for m in methods]
+            mean = [c.get("success", {}).get("mean", 0.0) for c in cells]
+            ax.bar(x + 0.4 * j - 0.2, mean, 0.4, yerr=[c.get("success", {}).get("std", 0.0) for c in cells],
+                   label=f"kit, {sp}", color=("tab:blue", "tab:orange")[j])
+            paper = [PAPER[task].get(m, {}).get(sp, {}).get("success") for m in methods]
+            ax.scatter([xi + 0.4 * j - 0.2 for xi, p in zip(x, paper) if p], [p[0] for p in paper if p],
+                       marker="_", s=300, color="k", label="paper" if j == 0 else None, zorder=3)
+        seeds = [summary[task][m].get("seen", {}).get("n_seeds", 0) for m in methods]
+        ax.set_xticks(x, [f"{METHOD_NAMES[m]}\n({n} seed{'s' * (n != 1)})" for m, n in zip(methods, seeds)],
+                      rotation=30, ha="right", fontsize=7)
+        ax.set(ylim=(0, 105), ylabel="success [%] (sampled policy)", title=task)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "headline.png", dpi=110)
+    plt.close(fig)
+    return out / "headline.png"
+
+
 RUN_RECORD = ("config.yaml", "argv.json", "metrics.jsonl", "eval.json", "curves.png")  # no checkpoint
 
 
@@ -2489,6 +2537,7 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     (out / "tables.md").write_text(markdown_tables(summary) + "\n" + wall_clock_table(train_wall_clock(runs)))
     plot_report(runs, summary, out)
+    plot_headline(summary, out)
     if (out / "runs").resolve() != runs:
         for ev in sorted(runs.glob("*/*/seed*/eval.json")):
             dst = out / "runs" / ev.parent.relative_to(runs)
@@ -2499,25 +2548,77 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
     return summary
 
 
-MATRIX_METHODS = ("sparse", "sparse_her", "sparse_d", "sparse_d_her", "sparse_d_code")
+MATRIX_METHODS = ("sparse", "sparse_d", "sparse_her", "sparse_d_her", "sparse_d_code")  # the question's pair first
 ABLATIONS = ("sparse_init", "sparse_pd")
 
 
+def matrix_plan(seeds=(0, 1, 2), tasks=TASKS, methods=None) -> list[tuple[str, str, int]]:
+    """(task, method, seed) cells in run order: every teacher first, then the students seed by seed, so a
+    stopped matrix leaves whole seeds of every method (ablations on lane); `methods` keeps only those (a
+    student's teacher always stays in the plan)."""
+    plan = [(task, "dense", s) for task in tasks for s in seeds]
+    plan += [(task, m, s) for task in tasks for s in seeds
+             for m in MATRIX_METHODS + (ABLATIONS if task == "lane" else ())]
+    return [c for c in plan if methods is None or c[1] in methods or c[1] == "dense"]
+
+
+def matrix_job(preset: str, task: str, method: str, seed: int, out: str = "runs", overrides: list | None = None) -> Path:
+    """One cell of the matrix: train (resuming, or skipping a finished run), then evaluate unless eval.json
+    is newer than the checkpoint."""
+    cfg = load_config(preset, task, method, merge({"seed": seed, "out": out}, parse_sets(overrides)))
+    rd = train(cfg)
+    ev = rd / "eval.json"
+    if not ev.exists() or ev.stat().st_mtime < (rd / "checkpoint.pt").stat().st_mtime:
+        evaluate(rd)
+        print(f"evaluated {rd}")
+    return rd
+
+
 def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs", results: str = "results",
-           overrides: list | None = None) -> dict:
+           overrides: list | None = None, jobs: int = 1, methods=None) -> dict:
     """Teachers, then every student (ablations on lane), eval, report. Finished runs are skipped and
-    unfinished ones resume, so it can be stopped and restarted at any time."""
-    for task in tasks:
-        plan = [("dense", s) for s in seeds]
-        plan += [(m, s) for m in MATRIX_METHODS + (ABLATIONS if task == "lane" else ()) for s in seeds]
-        for method, seed in plan:
-            cfg = load_config(preset, task, method, merge({"seed": seed, "out": out}, parse_sets(overrides)))
-            rd = train(cfg)
-            ev = rd / "eval.json"
-            ck_mtime = (rd / "checkpoint.pt").stat().st_mtime
-            if not ev.exists() or ev.stat().st_mtime < ck_mtime:
-                evaluate(rd)
-                print(f"evaluated {rd}")
+    unfinished ones resume, so it can be stopped and restarted at any time. jobs > 1 runs that many cells at
+    once, each in its own process with cpu_count // jobs torch threads (two 2-thread trainings on 2 cores
+    slow each other several times over; two 1-thread ones do not), its output in <run>/log.txt; a student
+    starts once its teacher is done. Each cell's start and end go to <out>/matrix_log.jsonl."""
+    plan, outp = matrix_plan(seeds, tasks, methods), resolve(out)
+    outp.mkdir(parents=True, exist_ok=True)
+
+    def record(cell, t0: float, rc: int) -> None:
+        with open(outp / "matrix_log.jsonl", "a") as f:
+            f.write(json.dumps({"task": cell[0], "method": cell[1], "seed": cell[2], "start": round(t0, 1),
+                                "end": round(time.time(), 1), "rc": rc, "jobs": jobs}) + "\n")
+
+    if jobs <= 1:
+        for cell in plan:
+            t0 = time.time()
+            matrix_job(preset, *cell, out=out, overrides=overrides)
+            record(cell, t0, 0)
+        return report(out, results)
+    sets = list(overrides or []) + [f"train.threads={max(1, (os.cpu_count() or 1) // jobs)}"]
+    pending, running, done, failed = list(plan), {}, set(), []
+    while pending or running:
+        for cell in [c for c in pending if c[1] == "dense" or (c[0], "dense", c[2]) in done]:
+            if len(running) >= jobs or failed:
+                break
+            log = resolve(out) / cell[0] / cell[1] / f"seed{cell[2]}" / "log.txt"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            code = f"import rpwd; rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})"
+            with open(log, "a") as f:
+                proc = subprocess.Popen([sys.executable, "-c", code], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
+            running[cell] = (proc, time.time(), log)
+            pending.remove(cell)
+        if failed and not running:
+            break
+        time.sleep(0.5)
+        for cell, (proc, t0, log) in list(running.items()):
+            if proc.poll() is not None:
+                record(cell, t0, proc.returncode)
+                del running[cell]
+                (done.add(cell) if proc.returncode == 0 else failed.append((cell, log)))
+    if failed:
+        cell, log = failed[0]
+        raise RpwdError(f"matrix cell {'/'.join(map(str, cell))} failed; its output is in {log}")
     return report(out, results)
 
 
@@ -2729,6 +2830,31 @@ def bench_collect(preset: str = "cpu", n_envs=(1, 8, 16), rounds: int = 60) -> l
     return out
 
 
+def bench_markdown(result: dict) -> str:
+    """results/bench/bench.md: the bench's tables as the README quotes them, with the machine they ran on."""
+    m, pr = result["machine"], result["precision"]
+    flags = ", ".join(pr["cpu_bf16_flags"]) or "none"
+    out = [f"# `{result['command']}`\n", f"Machine: {m['cpu_model']}, {m['cpus']} CPUs, torch {m['torch']} (capability "
+           f"{m['torch_capability']}), {m['date']}. CPU bf16 flags: {flags}; `train.bf16: {pr['bf16_setting']}` runs "
+           f"**{'bf16' if pr['bf16'] else 'fp32'}** here.\n",
+           f"Env (sim + BEV, random actions with resets, median of {result['env']['repeats']} interleaved repeats of "
+           f"{result['env']['steps_per_repeat']} steps, {result['env']['bev_size']}x{result['env']['bev_size']}):\n",
+           "| env | ms / step | steps / s |", "|---|---|---|"]
+    out += [f"| {k} | {v} | {result['env']['steps_per_s'][k]} |" for k, v in result["env"]["ms_per_step"].items()]
+    out += ["", "Collection (lane, cpu-preset networks, one batched `Agent.act` per round over N envs, median of 3):\n",
+            "| envs | ms per env step | env steps / s |", "|---|---|---|"]
+    out += [f"| {c['envs']} | {c['ms_per_env_step']} | {c['env_steps_per_s']} |" for c in result["collect"]]
+    out += ["", "Agent (one process per row; replay filled to capacity; median of 3):\n",
+            "| sizes | batch | bf16 setting -> ran | full update s | wm upd/s | imagination/s | ac upd/s | peak RSS GB |",
+            "|---|---|---|---|---|---|---|---|"]
+    for a in result["agent"]:
+        sizes = "reference" if any("seq_len=32" in o for o in a["overrides"]) else a["preset"]
+        out.append(f"| {sizes} | {a['batch']} | {a['bf16_setting']} -> {'bf16' if a['bf16'] else 'fp32'} | "
+                   f"{a['full_update_s']} | {a['wm_updates_per_s']} | {a['imagine_per_s']} | {a['ac_updates_per_s']} | "
+                   f"{a['peak_rss_gb']} |")
+    return "\n".join(out) + "\n"
+
+
 def machine_info() -> dict:
     import platform
     import torch
@@ -2794,6 +2920,9 @@ def parse_args(argv=None):
     p.add_argument("--runs", default="runs", help="report: root of the run directories")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="matrix: seeds")
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS, help="matrix: tasks")
+    p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS),
+                   help="matrix: only these methods (their teachers always run)")
+    p.add_argument("--jobs", type=int, default=1, help="matrix: cells at once, each with cpu_count // jobs threads")
     p.add_argument("--route", type=int, default=0)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seed", type=int, default=0)
@@ -2833,7 +2962,7 @@ def main(argv=None) -> int:
             for sp, block in res["splits"].items():
                 agg = block["aggregate"]
                 print(f"{sp} ({agg['episodes']} episodes): " + ", ".join(f"{k} {agg[k]:.3g}" for k in
-                                                                       OVERTAKE_METRICS + ("sampled_success",) if k in agg))
+                                                                       OVERTAKE_METRICS + ("greedy_success",) if k in agg))
             if args.video:
                 print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
             print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")
@@ -2843,7 +2972,8 @@ def main(argv=None) -> int:
             print(markdown_tables(json.loads((resolve(out) / "summary.json").read_text())))
             print(f"wrote {resolve(out)}/summary.json, tables.md and plots")
         elif args.stage == "matrix":
-            matrix(args.preset, args.seeds, args.tasks, out=args.out or "runs", overrides=args.set)
+            matrix(args.preset, args.seeds, args.tasks, out=args.out or "runs", overrides=args.set, jobs=args.jobs,
+                   methods=args.methods)
         elif args.stage == "render":
             cfg = config_from_args(args, "dense")
             split = args.split if args.split in SPLITS else "train"
@@ -2872,8 +3002,9 @@ def main(argv=None) -> int:
             path = resolve(cfg.out) / "bench" / "bench.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(result, indent=2))
-            print(json.dumps({k: result[k] for k in ("precision", "env", "collect", "agent")}, indent=2))
-            print(f"wrote {path}")
+            (path.parent / "bench.md").write_text(bench_markdown(result))
+            print(bench_markdown(result))
+            print(f"wrote {path} and {path.parent / 'bench.md'}")
     except RpwdError as e:
         sys.stderr.write(f"rpwd: error: {e}\n")
         return 2

@@ -408,6 +408,15 @@ def test_cli_render_and_bench(tmp_path):
     out = rpwd.bench_env(steps=50, repeats=1)
     assert set(out["speedup_vs_racetrack"]) == {"lane", "overtake"}
     assert all(v > 0 for v in out["steps_per_s"].values())
+    result = {"command": "python rpwd.py --stage bench", "machine": rpwd.machine_info(),
+              "precision": rpwd.precision_info("auto"), "env": out,
+              "collect": rpwd.bench_collect("smoke", n_envs=(1, 2), rounds=3),
+              "agent": [rpwd.bench_agent_one("smoke", repeats=1)]}
+    md = rpwd.bench_markdown(result)
+    ran = "bf16" if rpwd.use_bf16("auto") else "fp32"
+    assert f"runs **{ran}** here" in md and rpwd.machine_info()["cpu_model"] in md
+    assert f"| smoke | 4x8 | auto -> {ran} | {result['agent'][0]['full_update_s']} |" in md
+    assert "| 2 | " in md and "| lane | " in md
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -667,7 +676,7 @@ def _fake_run(root, task, method, seed, success_seen, success_unseen):
     rd = root / task / method / f"seed{seed}"
     rd.mkdir(parents=True)
     block = lambda s: {"aggregate": {"episodes": 4, "success": s, "coll_per_km": s / 10, "lane_inv_per_km": 1.0,
-                                     "off_centre": 0.1, "km": 1.0, "sampled_success": s / 2}}
+                                     "off_centre": 0.1, "km": 1.0, "greedy_success": s / 2}}
     (rd / "eval.json").write_text(json.dumps({"task": task, "method": method, "seed": seed,
                                               "splits": {"train": block(success_seen), "test": block(success_unseen)}}))
     (rd / "metrics.jsonl").write_text("\n".join(json.dumps({"step": s, "wall_s": 6.0 * s * (seed + 1),
@@ -687,6 +696,7 @@ def test_report_aggregates_across_seeds(tmp_path):
     md = (tmp_path / "results" / "tables.md").read_text()
     assert "Table I" in md and "Table II" in md and "92.48" in md  # the paper's number beside the kit's
     assert (tmp_path / "results" / "curves_lane.png").exists() and (tmp_path / "results" / "bars_lane.png").exists()
+    assert (tmp_path / "results" / "headline.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "results" / "summary.json").read_text())
     assert saved["lane"]["sparse_d"]["unseen"]["success"]["std"] == 10.0
     assert (tmp_path / "results" / "runs" / "lane" / "sparse_d" / "seed1" / "eval.json").exists()
@@ -844,6 +854,20 @@ def test_corrupt_and_mismatched_checkpoints_are_refused(smoke_teacher, tmp_path)
     assert r.returncode == 2 and "deter 32 (teacher) vs 48 (student)" in r.stderr
 
 
+def test_checkpoint_from_other_networks_is_refused_in_one_line(smoke_teacher, tmp_path):
+    ck = torch.load(smoke_teacher / "lane" / "dense" / "seed0" / "checkpoint.pt", weights_only=True)
+    ck["agent"]["actor.net.0.weight"] = ck["agent"]["actor.net.0.weight"][:, :-1]  # as if the kit's nets changed
+    rd = tmp_path / "lane" / "dense" / "seed0"
+    rd.mkdir(parents=True)
+    torch.save(ck, rd / "checkpoint.pt")
+    r = cli("--stage", "eval", "--run", str(rd), "--episodes", "1")
+    assert r.returncode == 2 and "does not fit this version's networks" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    r = cli("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path / "s"),
+            "--teacher", str(rd / "checkpoint.pt"))
+    assert r.returncode == 2 and "does not fit this version's networks" in r.stderr
+
+
 def test_distillation_without_a_teacher_names_the_command(tmp_path):
     r = cli("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path))
     assert r.returncode == 2 and "python rpwd.py --stage teacher --task lane --preset smoke --seed 0" in r.stderr
@@ -870,9 +894,9 @@ def test_eval_stage_and_video(smoke_teacher):
     ev = rpwd.evaluate(rd, split="train", per_route=2)  # the default: every route several times, two policies
     block = ev["splits"]["train"]
     n_routes = len(rpwd.make_routes("lane", "train"))
-    assert block["aggregate"]["episodes"] == len(block["sampled_episodes"]) == 2 * n_routes
+    assert block["aggregate"]["episodes"] == len(block["greedy_episodes"]) == 2 * n_routes
     assert all(r["episodes"] == 2 for r in block["routes"].values()) and len(block["routes"]) == n_routes
-    assert 0.0 <= block["aggregate"]["sampled_success"] <= 100.0
+    assert 0.0 <= block["aggregate"]["greedy_success"] <= 100.0
 
 
 def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
@@ -887,6 +911,29 @@ def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
                           overrides=sets)
     assert [p.stat().st_mtime for p in cks] == mtimes  # nothing retrained
     assert set(summary["lane"]) == {"dense", "sparse"}
+
+
+def _losses(rd):
+    rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines() if l]
+    return [{k: v for k, v in r.items() if k.startswith(("wm/", "ac/"))} for r in rows]
+
+
+def test_matrix_jobs_run_cells_in_parallel_with_the_serial_losses(tmp_path, monkeypatch):
+    monkeypatch.setattr(rpwd, "MATRIX_METHODS", ("sparse",))
+    monkeypatch.setattr(rpwd, "ABLATIONS", ())
+    sets = ["train.env_steps=160", "train.prefill=100", "train.eval_every=1000", "train.eval_episodes=1"]
+    a, b = tmp_path / "jobs", tmp_path / "serial"
+    rpwd.matrix("smoke", seeds=[0, 1], tasks=["lane"], out=str(a), results=str(tmp_path / "ra"), overrides=sets, jobs=2)
+    rpwd.matrix("smoke", seeds=[0, 1], tasks=["lane"], out=str(b), results=str(tmp_path / "rb"),
+                overrides=sets + ["train.threads=1"])  # what each of the two jobs ran with on this 2-core box
+    for cell in ("dense/seed0", "dense/seed1", "sparse/seed0", "sparse/seed1"):
+        assert _losses(a / "lane" / cell) == _losses(b / "lane" / cell) != []
+        assert (a / "lane" / cell / "log.txt").exists() and (a / "lane" / cell / "eval.json").exists()
+    log = {(r["method"], r["seed"]): r for r in map(json.loads, (a / "matrix_log.jsonl").read_text().splitlines())}
+    assert all(r["rc"] == 0 and r["jobs"] == 2 for r in log.values()) and len(log) == 4
+    for seed in (0, 1):  # a student starts only once its own teacher is done
+        assert log[("sparse", seed)]["start"] >= log[("dense", seed)]["end"]
+    assert log[("dense", 1)]["start"] < log[("dense", 0)]["end"]  # the two teachers ran at the same time
 
 
 def test_notebook_runs_top_to_bottom(tmp_path, monkeypatch):

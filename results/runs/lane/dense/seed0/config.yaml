@@ -22,8 +22,8 @@ env:
   stall_kmh: 1.0
   stall_seconds: 10.0
   success_radius: 2.0
-  success_reward: 1.0
-  collision_penalty: 0.0
+  success_reward: 200.0
+  collision_penalty: 150.0
   lane_centre: 10.0
   lane_heading: 100.0
   lane_speed: 1.0
@@ -67,7 +67,7 @@ train:
   prefill: 2000
   batch_size: 16
   seq_len: 16
-  train_ratio: 8.0
+  train_ratio: 12.0
   replay_capacity: 30000
   prioritized: false
   alpha: 0.7
@@ -99,7 +99,7 @@ train:
   ckpt_every: 250
   ckpt_minutes: 3.0
   envs: 8
-  threads: 2
+  threads: 1
   bf16: auto
 method_cfg:
   reward: dense
@@ -126,3 +126,4 @@ distill:
 her:
   k: 4
   horizon: 5
+  min_goal_dist: 0.0
