@@ -2615,7 +2615,10 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
             if proc.poll() is not None:
                 record(cell, t0, proc.returncode)
                 del running[cell]
-                (done.add(cell) if proc.returncode == 0 else failed.append((cell, log)))
+                if proc.returncode == 0:
+                    done.add(cell)
+                else:
+                    failed.append((cell, log))
     if failed:
         cell, log = failed[0]
         raise RpwdError(f"matrix cell {'/'.join(map(str, cell))} failed; its output is in {log}")
