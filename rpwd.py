@@ -2579,8 +2579,8 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     """Teachers, then every student (ablations on lane), eval, report. Finished runs are skipped and
     unfinished ones resume, so it can be stopped and restarted at any time. jobs > 1 runs that many cells at
     once, each in its own process with cpu_count // jobs torch threads (two 2-thread trainings on 2 cores
-    slow each other several times over; two 1-thread ones do not), its output in <run>/log.txt; a student
-    starts once its teacher is done. Each cell's start and end go to <out>/matrix_log.jsonl."""
+    slow each other several times over), its output in <run>/log.txt; a student starts once its teacher is
+    done. Each cell's start and end go to <out>/matrix_log.jsonl."""
     plan, outp = matrix_plan(seeds, tasks, methods), resolve(out)
     outp.mkdir(parents=True, exist_ok=True)
 
@@ -2601,7 +2601,7 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
         for cell in [c for c in pending if c[1] == "dense" or (c[0], "dense", c[2]) in done]:
             if len(running) >= jobs or failed:
                 break
-            log = resolve(out) / cell[0] / cell[1] / f"seed{cell[2]}" / "log.txt"
+            log = outp / cell[0] / cell[1] / f"seed{cell[2]}" / "log.txt"
             log.parent.mkdir(parents=True, exist_ok=True)
             code = f"import rpwd; rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})"
             with open(log, "a") as f:
@@ -3005,8 +3005,9 @@ def main(argv=None) -> int:
             path = resolve(cfg.out) / "bench" / "bench.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(result, indent=2))
-            (path.parent / "bench.md").write_text(bench_markdown(result))
-            print(bench_markdown(result))
+            md = bench_markdown(result)
+            (path.parent / "bench.md").write_text(md)
+            print(md)
             print(f"wrote {path} and {path.parent / 'bench.md'}")
     except RpwdError as e:
         sys.stderr.write(f"rpwd: error: {e}\n")
