@@ -17,15 +17,17 @@ presets:
     model: {cnn_depth: 4, vec_units: 8, deter: 32, stoch: 4, classes: 4, hidden: 32, units: 32, layers: 1}
     train: {env_steps: 300, prefill: 150, batch_size: 4, seq_len: 8, train_ratio: 32, replay_capacity: 2000,
             horizon: 5, eval_every: 300, eval_episodes: 1, log_every: 100, ckpt_every: 10}
-  # sized for a 2-core CPU, where one update costs as much as hundreds of env steps: many cheap env steps
-  # (8 envs, one batched policy forward), short sequences and ratio 12 (1 312 updates; at ratio 8 only one
-  # lane teacher seed in three learnt, and a depth-8, 128-unit net at ratio 12 learnt and then lost it)
+  # sized for a 2-core CPU, where one update costs as much as hundreds of env steps: a 32 px view, small nets
+  # and ratio 24 (1 687 updates). Small nets trained often learnt where big ones trained rarely did: the lane
+  # teacher, seed 0, reached 83% sampled success at 10 000 env steps and 100% at 20 000 with these sizes, while
+  # 16-channel CNN, 256-unit nets at ratio 12 still had 0% at 15 000 (both two at a time on the 2-core Xeon).
   cpu:
-    env: {success_reward: 200.0, collision_penalty: 150.0}  # the authors' released sparse reward (paper: 1 / 0)
-    model: {cnn_depth: 16, deter: 256, stoch: 16, classes: 16, hidden: 256, units: 256, layers: 2}
-    # (lrs above the paper's 1e-4 / 3e-5: with those the actor was still near-uniform after 650 updates)
-    train: {env_steps: 30000, prefill: 2000, envs: 8, batch_size: 16, seq_len: 16, train_ratio: 12, replay_capacity: 30000,
-            wm_lr: 3.0e-4, ac_lr: 1.0e-4, eval_every: 5000, eval_episodes: 12, log_every: 1000}
+    env: {bev_size: 32, success_reward: 200.0, collision_penalty: 150.0}  # authors' released sparse reward (paper: 1 / 0)
+    model: {cnn_depth: 8, deter: 128, stoch: 16, classes: 16, hidden: 128, units: 128, layers: 2}
+    # (lrs above the paper's 1e-4 / 3e-5: with those the actor was still near-uniform after 650 updates; the
+    # replay holds the whole run, reset frames included)
+    train: {env_steps: 20000, prefill: 2000, envs: 8, batch_size: 16, seq_len: 16, train_ratio: 24, replay_capacity: 30000,
+            wm_lr: 3.0e-4, ac_lr: 3.0e-4, eval_every: 5000, eval_episodes: 12, log_every: 1000}
   # the paper's Tables wm-arch and ac-train, for a GPU
   paper:
     env: {bev_size: 128}

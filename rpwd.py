@@ -85,7 +85,7 @@ def check_choice(name: str, value: Any, choices) -> None:
 @dataclass
 class EnvConfig:
     # Observation
-    bev_size: int = 64  # H = W of the BEV (128 in the paper preset)
+    bev_size: int = 64  # H = W of the BEV (32 in the cpu preset, 128 in the paper preset)
     bev_metres: float = 40.0  # side of the square view: a 20 m high camera with a 90 deg lens in CARLA
     bev_behind: float = 0.25  # fraction of the view behind the ego, so it sees more road ahead
     marking_width: float = 0.3  # painted line width (m); at least one pixel
@@ -2566,7 +2566,9 @@ def matrix_job(preset: str, task: str, method: str, seed: int, out: str = "runs"
     """One cell of the matrix: train (resuming, or skipping a finished run), then evaluate unless eval.json
     is newer than the checkpoint."""
     cfg = load_config(preset, task, method, merge({"seed": seed, "out": out}, parse_sets(overrides)))
-    rd = train(cfg)
+    stage = ["--stage", "teacher"] if method == "dense" else ["--stage", "student", "--method", method]
+    argv = ["rpwd.py", *stage, "--task", task, "--preset", preset, "--seed", str(seed), "--out", str(out)]
+    rd = train(cfg, argv=argv + (["--set", *overrides] if overrides else []))  # the cell as one CLI command
     ev = rd / "eval.json"
     if not ev.exists() or ev.stat().st_mtime < (rd / "checkpoint.pt").stat().st_mtime:
         evaluate(rd)
@@ -2603,7 +2605,8 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                 break
             log = outp / cell[0] / cell[1] / f"seed{cell[2]}" / "log.txt"
             log.parent.mkdir(parents=True, exist_ok=True)
-            code = f"import rpwd; rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})"
+            code = (f"import sys, rpwd\ntry:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
+                    "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')")  # one line, as the CLI's
             with open(log, "a") as f:
                 proc = subprocess.Popen([sys.executable, "-c", code], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
             running[cell] = (proc, time.time(), log)
@@ -2621,7 +2624,8 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                     failed.append((cell, log))
     if failed:
         cell, log = failed[0]
-        raise RpwdError(f"matrix cell {'/'.join(map(str, cell))} failed; its output is in {log}")
+        last = (log.read_text().strip().splitlines() or ["(no output)"])[-1]
+        raise RpwdError(f"matrix cell {'/'.join(map(str, cell))} failed ({last}); its output is in {log}")
     return report(out, results)
 
 

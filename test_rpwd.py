@@ -223,10 +223,12 @@ def test_registered_ids_and_bev_size():
     assert big.reset(seed=0)[0]["bev"].shape == (3, 128, 128)
 
 
+@pytest.mark.parametrize("size", [64, 32])  # 32: the cpu preset's view
 @pytest.mark.parametrize("task", rpwd.TASKS)
-def test_bev_is_semantic_and_egocentric(task):
-    env = rpwd.make_env(task, "train")
+def test_bev_is_semantic_and_egocentric(task, size):
+    env = rpwd.make_env(task, "train", bev_size=size)
     obs, _ = env.reset(seed=0)
+    assert obs["bev"].shape == (3, size, size)
     pix = obs["bev"].reshape(3, -1).T
     palette = {tuple(c) for c in rpwd.PALETTE}
     assert {tuple(p) for p in pix} <= palette  # no anti-aliasing: every pixel is one class
@@ -234,8 +236,8 @@ def test_bev_is_semantic_and_egocentric(task):
     assert {(128, 64, 128), (157, 234, 50), (0, 0, 142), (0, 0, 0)} <= present
     # the ego sits at the bottom-centre quarter and faces up: more road ahead than behind
     cls = (obs["bev"] == np.array([0, 0, 142])[:, None, None]).all(0)
-    rows = np.flatnonzero(cls[:, 30:34].any(1))
-    assert rows.min() > 40 and rows.max() < 56
+    rows = np.flatnonzero(cls[:, size * 30 // 64:size * 34 // 64].any(1))
+    assert rows.min() > size * 40 / 64 and rows.max() < size * 56 / 64
 
 
 def test_same_seed_same_frames_and_infos():
@@ -404,7 +406,8 @@ def test_cli_render_and_bench(tmp_path):
     assert r.returncode == 0, r.stderr
     import cv2
     img = cv2.imread(str(tmp_path / "render" / "overtake_test.png"))
-    assert img is not None and img.shape[0] == 128 and img.shape[1] > 8 * 128
+    side = 2 * rpwd.load_config("cpu", "overtake").env.bev_size  # the preset's view, drawn at scale 2
+    assert img is not None and img.shape[0] == side and img.shape[1] > 8 * side
     out = rpwd.bench_env(steps=50, repeats=1)
     assert set(out["speedup_vs_racetrack"]) == {"lane", "overtake"}
     assert all(v > 0 for v in out["steps_per_s"].values())
@@ -934,6 +937,9 @@ def test_matrix_jobs_run_cells_in_parallel_with_the_serial_losses(tmp_path, monk
     for seed in (0, 1):  # a student starts only once its own teacher is done
         assert log[("sparse", seed)]["start"] >= log[("dense", seed)]["end"]
     assert log[("dense", 1)]["start"] < log[("dense", 0)]["end"]  # the two teachers ran at the same time
+    argv = json.loads((a / "lane" / "sparse" / "seed1" / "argv.json").read_text())["argv"]
+    assert argv[:9] == ["rpwd.py", "--stage", "student", "--method", "sparse", "--task", "lane", "--preset", "smoke"]
+    assert rpwd.config_from_args(rpwd.parse_args(argv[1:]), "sparse").seed == 1  # the cell as one CLI command
 
 
 def test_notebook_runs_top_to_bottom(tmp_path, monkeypatch):
@@ -1272,3 +1278,17 @@ def test_her_free_successes_and_the_minimum_goal_distance():
         g = c["desired_goal"][0]
         assert not c["her_free"] or np.linalg.norm(np.diff(seq["achieved_goal"], axis=0), axis=-1).max() < 3.0
     assert np.mean([c["her_free"] for c in far]) < np.mean([c["her_free"] for c in copies])
+
+
+def test_matrix_job_failure_is_one_line_and_stops_the_matrix(tmp_path, monkeypatch):
+    monkeypatch.setattr(rpwd, "MATRIX_METHODS", ("sparse",))
+    monkeypatch.setattr(rpwd, "ABLATIONS", ())
+    rd = tmp_path / "runs" / "lane" / "dense" / "seed0"
+    rd.mkdir(parents=True)
+    (rd / "checkpoint.pt").write_bytes(b"not a checkpoint")  # the teacher's cell cannot resume
+    with pytest.raises(rpwd.RpwdError, match=r"matrix cell lane/dense/0 failed \(rpwd: error: corrupt checkpoint"):
+        rpwd.matrix("smoke", seeds=[0], tasks=["lane"], out=str(tmp_path / "runs"), results=str(tmp_path / "res"),
+                    jobs=2)
+    assert "Traceback" not in (rd / "log.txt").read_text()
+    log = [json.loads(l) for l in (tmp_path / "runs" / "matrix_log.jsonl").read_text().splitlines()]
+    assert [(r["method"], r["rc"]) for r in log] == [("dense", 1)]  # its student never started

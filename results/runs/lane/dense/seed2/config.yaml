@@ -6,7 +6,7 @@ device: cpu
 out: runs
 teacher: ''
 env:
-  bev_size: 64
+  bev_size: 32
   bev_metres: 40.0
   bev_behind: 0.25
   marking_width: 0.3
@@ -52,22 +52,22 @@ env:
   lead_swing_amplitude: 0.2
   lead_swing_trigger: 20.0
 model:
-  cnn_depth: 16
+  cnn_depth: 8
   vec_units: 16
-  deter: 256
+  deter: 128
   stoch: 16
   classes: 16
-  hidden: 256
-  units: 256
+  hidden: 128
+  units: 128
   layers: 2
   unimix: 0.01
   bins: 255
 train:
-  env_steps: 30000
+  env_steps: 20000
   prefill: 2000
   batch_size: 16
   seq_len: 16
-  train_ratio: 12.0
+  train_ratio: 24.0
   replay_capacity: 30000
   prioritized: false
   alpha: 0.7
@@ -86,7 +86,7 @@ train:
   wm_lr: 0.0003
   wm_eps: 1.0e-08
   wm_clip: 1000.0
-  ac_lr: 0.0001
+  ac_lr: 0.0003
   ac_eps: 1.0e-05
   ac_clip: 100.0
   entropy: 0.0003
