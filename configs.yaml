@@ -20,7 +20,7 @@ presets:
   # sized for a 2-core CPU, where one update costs as much as hundreds of env steps: a 32 px view, small nets
   # and ratio 24 (1 687 updates). Small nets trained often learnt where big ones trained rarely did: the lane
   # teacher, seed 0, reached 83% sampled success at 10 000 env steps and 100% at 20 000 with these sizes, while
-  # 16-channel CNN, 256-unit nets at ratio 12 still had 0% at 15 000 (both two at a time on the 2-core Xeon).
+  # 16-channel CNN, 256-unit nets at ratio 12 still had 0% at 15 000 (both two at a time on the 2-core Xeon without bf16 units, fp32).
   cpu:
     env: {bev_size: 32, success_reward: 200.0, collision_penalty: 150.0}  # authors' released sparse reward (paper: 1 / 0)
     model: {cnn_depth: 8, deter: 128, stoch: 16, classes: 16, hidden: 128, units: 128, layers: 2}
