@@ -2936,7 +2936,9 @@ def parse_args(argv=None):
     p.add_argument("--out", default=None, help="output root (default: runs/ next to rpwd.py)")
     p.add_argument("--teacher", default=None, help="teacher checkpoint (default runs/<task>/dense/seed<seed>/checkpoint.pt)")
     p.add_argument("--device", default=None, choices=["cpu", "cuda"])
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. train.env_steps=5000")
+    # extend: `--set a=1 --set b=2` keeps both (a plain store kept only the last flag's keys, silently)
+    p.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
+                   help="config overrides, e.g. train.env_steps=5000 (repeatable)")
     return p.parse_args(argv)
 
 

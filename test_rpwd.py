@@ -877,6 +877,13 @@ def test_distillation_without_a_teacher_names_the_command(tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
+def test_repeated_set_flags_all_apply():
+    args = rpwd.parse_args(["--stage", "teacher", "--task", "lane", "--preset", "smoke", "--set", "train.threads=1",
+                            "--set", "train.env_steps=400", "model.deter=24"])
+    cfg = rpwd.config_from_args(args, "dense")
+    assert (cfg.train.threads, cfg.train.env_steps, cfg.model.deter) == (1, 400, 24)
+
+
 def test_cli_rejects_unknown_keys_and_types(tmp_path):
     for sets, needle in ((["train.nope=1"], "train.nope"), (["train.batch_size=big"], "wants int"),
                          (["method_cfg.reward=shaped"], "dense, sparse")):
