@@ -122,6 +122,9 @@ class EnvConfig:
     ot_collision: float = 500.0  # paper; the authors' code used 50
     ot_stay: float = 0.3  # +-c / (0.5 + |dy|) lane-discipline shaping
     ot_early_dist: float = 10.0  # lane changes with the lead further ahead than this are early
+    # in the passing window the lane discipline keeps the passing lane (authors' code: "penalize vehicle staying
+    # in the lane when overtaking"); False: the window is free of it
+    ot_pass_lane: bool = False
     # -c * |dy| from the spawn lane once past the passing window: the authors' base reward follows waypoints
     # of the spawn lane, so it pulls the ego back after the pass; without it the teacher stayed left
     ot_centre: float = 0.5
@@ -704,11 +707,14 @@ def overtake_dense_terms(st: dict, cfg: EnvConfig) -> dict:
     """Paper: progress and speed along the lane, low-speed, collision, lane discipline, exceed/overtake."""
     v = cfg.ot_speed_target
     dy = abs(st["spawn_offset"])
-    in_lane = dy < cfg.lane_width / 2
     # passing window: from ot_early_dist behind the lead to ot_overtake_ahead past it (authors' window)
     gap = st["lead_gap"]
     passing = -cfg.ot_overtake_ahead < gap < cfg.ot_early_dist and not st["overtaken"]
-    stay = 0.0 if passing else (cfg.ot_stay / (0.5 + dy) if in_lane else -cfg.ot_stay)  # beside the lead: free
+    if passing and not cfg.ot_pass_lane:
+        stay = 0.0  # beside the lead: free
+    else:  # +-c / (0.5 + |dy|) around the lane to keep: the spawn lane, or in the window the passing lane
+        dl = abs(st["spawn_offset"] - cfg.lane_width) if passing else dy
+        stay = cfg.ot_stay / (0.5 + dl) if dl < cfg.lane_width / 2 else -cfg.ot_stay
     # past the window: a pull back into the spawn lane proportional to the offset
     centre = -cfg.ot_centre * min(dy, cfg.lane_width) if gap <= -cfg.ot_overtake_ahead or st["overtaken"] else 0.0
     return {
