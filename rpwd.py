@@ -122,8 +122,9 @@ class EnvConfig:
     ot_collision: float = 500.0  # paper; the authors' code used 50
     ot_stay: float = 0.3  # +-c / (0.5 + |dy|) lane-discipline shaping
     ot_early_dist: float = 10.0  # lane changes with the lead further ahead than this are early
-    # in the passing window the lane discipline keeps the passing lane (authors' code: "penalize vehicle staying
-    # in the lane when overtaking"); False: the window is free of it
+    # True: in the passing window the lane to keep is the passing lane (authors' code: "penalize vehicle staying
+    # in the lane when overtaking"), and the ot_centre pull into the lane to keep applies on every step.
+    # False: the window is free of lane discipline and the pull starts past it
     ot_pass_lane: bool = False
     # -c * |dy| from the spawn lane once past the passing window: the authors' base reward follows waypoints
     # of the spawn lane, so it pulls the ego back after the pass; without it the teacher stayed left
@@ -710,13 +711,14 @@ def overtake_dense_terms(st: dict, cfg: EnvConfig) -> dict:
     # passing window: from ot_early_dist behind the lead to ot_overtake_ahead past it (authors' window)
     gap = st["lead_gap"]
     passing = -cfg.ot_overtake_ahead < gap < cfg.ot_early_dist and not st["overtaken"]
+    past = gap <= -cfg.ot_overtake_ahead or st["overtaken"]
+    dl = abs(st["spawn_offset"] - cfg.lane_width) if passing else dy  # |dy| from the lane to keep
     if passing and not cfg.ot_pass_lane:
         stay = 0.0  # beside the lead: free
     else:  # +-c / (0.5 + |dy|) around the lane to keep: the spawn lane, or in the window the passing lane
-        dl = abs(st["spawn_offset"] - cfg.lane_width) if passing else dy
         stay = cfg.ot_stay / (0.5 + dl) if dl < cfg.lane_width / 2 else -cfg.ot_stay
-    # past the window: a pull back into the spawn lane proportional to the offset
-    centre = -cfg.ot_centre * min(dy, cfg.lane_width) if gap <= -cfg.ot_overtake_ahead or st["overtaken"] else 0.0
+    # a pull into that lane proportional to the offset: past the window only, or with ot_pass_lane everywhere
+    centre = -cfg.ot_centre * min(dl, cfg.lane_width) if past or cfg.ot_pass_lane else 0.0
     return {
         "progress": cfg.ot_progress * st["ds"],
         "speed": (v - abs(st["v_par"] - v) - 2 * abs(st["v_perp"])) * cfg.ot_speed_scale,

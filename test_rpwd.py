@@ -84,6 +84,8 @@ def test_overtake_dense_signs():
     g = lambda **kw: rpwd.overtake_dense_terms(step_state(**kw), rpwd.EnvConfig(ot_pass_lane=True))
     assert g(lead_gap=3.0, spawn_offset=4.0)["lane_discipline"] > 0 > g(lead_gap=3.0)["lane_discipline"]  # pass!
     assert g(lead_gap=30.0)["lane_discipline"] == f(lead_gap=30.0)["lane_discipline"]  # outside it: as before
+    assert g(lead_gap=30.0, spawn_offset=1.0)["lane_centre"] < 0 == f(lead_gap=30.0, spawn_offset=1.0)["lane_centre"]
+    assert g(lead_gap=3.0, spawn_offset=4.0)["lane_centre"] == 0 > g(lead_gap=3.0, spawn_offset=1.0)["lane_centre"]
     assert f(lead_gap=-5.0, spawn_offset=4.0)["lane_centre"] == 0  # just past it: still free
     back = [f(lead_gap=-20.0, spawn_offset=dy) for dy in (4.0, 2.5, 1.0, 0.0)]  # past it: come back
     assert back[0]["lane_discipline"] < 0 < back[2]["lane_discipline"]
