@@ -140,6 +140,9 @@ class EnvConfig:
     ot_success_needs_overtake: bool = False
     ot_band_right: float = 2.0  # leaving [-right, lane_width + left] around the spawn lane ends it
     ot_band_left: float = 2.0
+    # -c on leaving the band: both its edges are road edges (centre over the kerb), which the lane task counts as
+    # a collision; at 0 leaving the road ended the episode for free, and the teachers drifted off it
+    ot_off_band: float = 0.0
     # Lead vehicle (authors' code: steer 0.04 flipping at +-0.2 m, triggered within 20 m)
     lead_swing_steer: float = 0.04  # rad of heading offset while swinging
     lead_swing_amplitude: float = 0.2
@@ -724,6 +727,7 @@ def overtake_dense_terms(st: dict, cfg: EnvConfig) -> dict:
         "speed": (v - abs(st["v_par"] - v) - 2 * abs(st["v_perp"])) * cfg.ot_speed_scale,
         **low_speed_terms(st["speed"], st["stalled_s"], cfg),
         "collision": -cfg.ot_collision * st["collision"],
+        "off_band": -cfg.ot_off_band * st["off_band"],
         "lane_discipline": stay,
         "lane_centre": centre,
         "time": -cfg.ot_time,
@@ -889,7 +893,7 @@ class DrivingEnv(gym.Env):
                   else "off_band" if route.lead is not None and not (-cfg.ot_band_right <= y <= cfg.lane_width + cfg.ot_band_left)
                   else "past_goal" if s > route.s_goal + cfg.success_radius
                   else "")
-        st["success"] = success
+        st.update(success=success, off_band=reason == "off_band")
         terminated = bool(reason)
         truncated = not terminated and self.t >= cfg.max_steps
         terms = (lane_dense_terms if route.lead is None else overtake_dense_terms)(st, cfg)

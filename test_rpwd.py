@@ -29,7 +29,7 @@ def step_state(**kw):
     """A neutral step of privileged quantities: on the centre line at cruise speed, nothing happening."""
     st = dict(lateral_offset=0.0, heading_error=0.0, speed=CFG.cruise_kmh / 3.6, v_par=CFG.cruise_kmh / 3.6,
               v_perp=0.0, ds=0.5, collision=False, lane_invasion=False, stalled_s=0.0, success=False,
-              spawn_offset=0.0, lead_gap=30.0, overtaken=False, exceed_new=False, overtaken_new=False)
+              spawn_offset=0.0, lead_gap=30.0, overtaken=False, exceed_new=False, overtaken_new=False, off_band=False)
     st.update(kw)
     return st
 
@@ -76,6 +76,8 @@ def test_overtake_dense_signs():
     assert f(v_par=5.0)["speed"] > f(v_par=3.0)["speed"] > f(v_par=3.0, v_perp=1.0)["speed"]
     assert f(ds=1.0)["progress"] > 0
     assert f(collision=True)["collision"] == -500.0  # paper value; the authors' code used 50
+    assert f(off_band=True)["off_band"] == 0 > rpwd.overtake_dense_terms(
+        step_state(off_band=True), rpwd.EnvConfig(ot_off_band=500.0))["off_band"]
     assert f(exceed_new=True)["exceed"] == 200.0 and f(overtaken_new=True)["overtake"] == 200.0
     assert f()["exceed"] == f()["overtake"] == 0
     assert f(lead_gap=30.0)["lane_discipline"] > 0  # far from the lead: keep the lane
@@ -92,6 +94,13 @@ def test_overtake_dense_signs():
     assert [b["lane_centre"] for b in back] == sorted(b["lane_centre"] for b in back)  # pulls all the way in
     assert back[-1]["lane_centre"] == 0 and f(lead_gap=30.0, spawn_offset=4.0)["lane_centre"] == 0  # only after
     assert f(lead_gap=-5.0, spawn_offset=4.0, overtaken=True)["lane_centre"] < 0  # overtaken: window closed
+
+
+def test_leaving_the_overtake_band_pays_its_penalty():
+    env = rpwd.make_env("overtake", "train", "dense", ot_off_band=500.0)
+    ep = rpwd.run_episode(env, lambda o, i: rpwd.controls_to_action(1, 0), route=0, seed=0)  # hard right
+    assert ep["termination"] == "off_band" and ep["infos"][-1]["reward_terms"]["off_band"] == -500.0
+    assert all(i["reward_terms"]["off_band"] == 0 for i in ep["infos"][1:-1])
 
 
 def test_overtake_dense_rewards_the_full_manoeuvre():
