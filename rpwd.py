@@ -115,23 +115,24 @@ class EnvConfig:
     lane_goal: float = 200.0
     low_speed: float = 2.0  # per step below stall_kmh
     stall_penalty: float = 50.0  # per step once stalled longer than stall_seconds
-    # Overtake dense reward
+    # Overtake dense reward. The per-step terms must not drown beside the +-200..500 events: with 2 per metre
+    # and -1 per step (the former defaults) two cpu-preset teachers never passed the lead in 40 000 env steps
     ot_speed_target: float = 5.0  # m/s
     ot_speed_scale: float = 0.5  # (v* - |v_par - v*| - 2 |v_perp|) * scale
-    ot_progress: float = 2.0  # per metre along the route
+    ot_progress: float = 60.0  # per metre of progress along the route (authors' code: 60 per metre to the goal)
     ot_collision: float = 500.0  # paper; the authors' code used 50
     ot_stay: float = 0.3  # +-c / (0.5 + |dy|) lane-discipline shaping
     ot_early_dist: float = 10.0  # lane changes with the lead further ahead than this are early
     # True: in the passing window the lane to keep is the passing lane (authors' code: "penalize vehicle staying
     # in the lane when overtaking"), and the ot_centre pull into the lane to keep applies on every step.
     # False: the window is free of lane discipline and the pull starts past it
-    ot_pass_lane: bool = False
-    # -c * |dy| from the spawn lane once past the passing window: the authors' base reward follows waypoints
-    # of the spawn lane, so it pulls the ego back after the pass; without it the teacher stayed left
-    ot_centre: float = 0.5
-    # -c per step: following the lead to the goal takes twice the steps of passing it, so without this the
-    # per-step terms paid following (1 123, scripted, seen routes) almost as well as the full manoeuvre (1 196)
-    ot_time: float = 1.0
+    ot_pass_lane: bool = True
+    # -c * min(|dy|, lane width) from the lane to keep: the authors' base reward follows waypoints of the spawn
+    # lane, so it pulls the ego back after the pass; without it a teacher stayed left
+    ot_centre: float = 2.0
+    # -c per step: following the lead to the goal takes twice the steps of passing it, and progress pays per
+    # metre, not per second, so without this term following earns about as much as the full manoeuvre
+    ot_time: float = 10.0
     ot_exceed: float = 200.0
     ot_overtake: float = 200.0
     ot_overtake_ahead: float = 8.0  # m ahead of the lead ...
@@ -142,7 +143,7 @@ class EnvConfig:
     ot_band_left: float = 2.0
     # -c on leaving the band: both its edges are road edges (centre over the kerb), which the lane task counts as
     # a collision; at 0 leaving the road ended the episode for free, and the teachers drifted off it
-    ot_off_band: float = 0.0
+    ot_off_band: float = 500.0
     # Lead vehicle (authors' code: steer 0.04 flipping at +-0.2 m, triggered within 20 m)
     lead_swing_steer: float = 0.04  # rad of heading offset while swinging
     lead_swing_amplitude: float = 0.2

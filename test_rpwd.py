@@ -74,26 +74,29 @@ def test_lane_dense_signs():
 def test_overtake_dense_signs():
     f = lambda **kw: rpwd.overtake_dense_terms(step_state(**kw), CFG)
     assert f(v_par=5.0)["speed"] > f(v_par=3.0)["speed"] > f(v_par=3.0, v_perp=1.0)["speed"]
-    assert f(ds=1.0)["progress"] > 0
+    assert f(ds=1.0)["progress"] == 60.0  # authors' code: 60 per metre toward the goal
     assert f(collision=True)["collision"] == -500.0  # paper value; the authors' code used 50
-    assert f(off_band=True)["off_band"] == 0 > rpwd.overtake_dense_terms(
-        step_state(off_band=True), rpwd.EnvConfig(ot_off_band=500.0))["off_band"]
+    assert f(off_band=True)["off_band"] == -500.0 and f()["off_band"] == 0  # leaving the road
     assert f(exceed_new=True)["exceed"] == 200.0 and f(overtaken_new=True)["overtake"] == 200.0
     assert f()["exceed"] == f()["overtake"] == 0
+    # lane discipline: the spawn lane outside the passing window, the passing lane inside it
     assert f(lead_gap=30.0)["lane_discipline"] > 0  # far from the lead: keep the lane
     assert f(lead_gap=30.0, spawn_offset=4.0)["lane_discipline"] < 0  # early lane change
-    assert f(lead_gap=3.0, spawn_offset=4.0)["lane_discipline"] == 0  # beside the lead: free
-    g = lambda **kw: rpwd.overtake_dense_terms(step_state(**kw), rpwd.EnvConfig(ot_pass_lane=True))
-    assert g(lead_gap=3.0, spawn_offset=4.0)["lane_discipline"] > 0 > g(lead_gap=3.0)["lane_discipline"]  # pass!
-    assert g(lead_gap=30.0)["lane_discipline"] == f(lead_gap=30.0)["lane_discipline"]  # outside it: as before
-    assert g(lead_gap=30.0, spawn_offset=1.0)["lane_centre"] < 0 == f(lead_gap=30.0, spawn_offset=1.0)["lane_centre"]
-    assert g(lead_gap=3.0, spawn_offset=4.0)["lane_centre"] == 0 > g(lead_gap=3.0, spawn_offset=1.0)["lane_centre"]
-    assert f(lead_gap=-5.0, spawn_offset=4.0)["lane_centre"] == 0  # just past it: still free
+    assert f(lead_gap=3.0, spawn_offset=4.0)["lane_discipline"] > 0 > f(lead_gap=3.0)["lane_discipline"]  # pass!
+    # and a pull into the lane to keep on every step
+    assert f(lead_gap=30.0)["lane_centre"] == 0 > f(lead_gap=30.0, spawn_offset=1.0)["lane_centre"]
+    assert f(lead_gap=3.0, spawn_offset=4.0)["lane_centre"] == 0 > f(lead_gap=3.0, spawn_offset=1.0)["lane_centre"]
     back = [f(lead_gap=-20.0, spawn_offset=dy) for dy in (4.0, 2.5, 1.0, 0.0)]  # past it: come back
     assert back[0]["lane_discipline"] < 0 < back[2]["lane_discipline"]
     assert [b["lane_centre"] for b in back] == sorted(b["lane_centre"] for b in back)  # pulls all the way in
-    assert back[-1]["lane_centre"] == 0 and f(lead_gap=30.0, spawn_offset=4.0)["lane_centre"] == 0  # only after
+    assert back[-1]["lane_centre"] == 0
     assert f(lead_gap=-5.0, spawn_offset=4.0, overtaken=True)["lane_centre"] < 0  # overtaken: window closed
+    # the former defaults: no discipline in the window, the pull only past it, leaving the road free
+    old = rpwd.EnvConfig(ot_pass_lane=False, ot_off_band=0.0)
+    g = lambda **kw: rpwd.overtake_dense_terms(step_state(**kw), old)
+    assert g(lead_gap=3.0, spawn_offset=4.0)["lane_discipline"] == 0 == g(lead_gap=3.0)["lane_discipline"]
+    assert g(lead_gap=30.0, spawn_offset=4.0)["lane_centre"] == 0 == g(lead_gap=-5.0, spawn_offset=4.0)["lane_centre"]
+    assert g(lead_gap=-20.0, spawn_offset=2.5)["lane_centre"] < 0 and g(off_band=True)["off_band"] == 0
 
 
 def test_leaving_the_overtake_band_pays_its_penalty():
