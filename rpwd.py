@@ -116,7 +116,7 @@ class EnvConfig:
     low_speed: float = 2.0  # per step below stall_kmh
     stall_penalty: float = 50.0  # per step once stalled longer than stall_seconds
     # Overtake dense reward. The per-step terms must not drown beside the +-200..500 events: with 2 per metre
-    # and -1 per step (the former defaults) two cpu-preset teachers never passed the lead in 40 000 env steps
+    # and -1 per step (the former defaults) no cpu-preset teacher passed the lead in 32 000 and 40 000 env steps
     ot_speed_target: float = 5.0  # m/s
     ot_speed_scale: float = 0.5  # (v* - |v_par - v*| - 2 |v_perp|) * scale
     ot_progress: float = 60.0  # per metre of progress along the route (authors' code: 60 per metre to the goal)
