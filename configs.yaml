@@ -37,10 +37,7 @@ presets:
 
 tasks:
   lane: {}
-  # a 24 m view (0.75 m a pixel at the cpu preset's 32 px, against 1.25 m at 40 m): the ego's place in its lane
-  # and the gap beside the lead show; the authors' camera (10 m up, 110 deg) saw about 28 m
-  overtake:
-    env: {bev_metres: 24.0}
+  overtake: {}
 
 methods:
   dense:

@@ -86,7 +86,10 @@ def check_choice(name: str, value: Any, choices) -> None:
 class EnvConfig:
     # Observation
     bev_size: int = 64  # H = W of the BEV (32 in the cpu preset, 128 in the paper preset)
-    bev_metres: float = 40.0  # side of the square view: a 20 m high camera with a 90 deg lens in CARLA
+    bev_metres: float = 40.0  # lane: side of the square view, a 20 m high camera with a 90 deg lens in CARLA
+    # overtake: 0.75 m a pixel at 32 px (1.25 m at 40 m), so the ego's place in its lane and the gap beside the
+    # lead show; the authors' camera (10 m up, 110 deg) saw about 28 m
+    ot_bev_metres: float = 24.0
     bev_behind: float = 0.25  # fraction of the view behind the ego, so it sees more road ahead
     marking_width: float = 0.3  # painted line width (m); at least one pixel
     # Simulation
@@ -780,7 +783,7 @@ class DrivingEnv(gym.Env):
         cfg = self.cfg
         self.render_mode = render_mode
         self.routes = make_routes(task, split, cfg.lane_width)
-        mpp = cfg.bev_metres / cfg.bev_size
+        mpp = (cfg.bev_metres if task == "lane" else cfg.ot_bev_metres) / cfg.bev_size
         self.rasters = [Raster(r, mpp, cfg.marking_width, cfg.lane_width) for r in self.routes]
         n = cfg.bev_size
         self.observation_space = spaces.Dict({

@@ -99,6 +99,15 @@ def test_overtake_dense_signs():
     assert g(lead_gap=-20.0, spawn_offset=2.5)["lane_centre"] < 0 and g(off_band=True)["off_band"] == 0
 
 
+def test_overtake_view_is_closer_than_the_lane_view():
+    """env.ot_bev_metres (24 m) against bev_metres (40 m): the same car covers more pixels at the same size."""
+    px = {}
+    for task in rpwd.TASKS:
+        obs, _ = rpwd.make_env(task, bev_size=32).reset(seed=0, options={"route": 0, "no_jitter": True})
+        px[task] = int(np.all(obs["bev"].transpose(1, 2, 0) == [0, 0, 142], -1).sum())
+    assert px["overtake"] > px["lane"] > 0
+
+
 def test_leaving_the_overtake_band_pays_its_penalty():
     env = rpwd.make_env("overtake", "train", "dense", ot_off_band=500.0)
     ep = rpwd.run_episode(env, lambda o, i: rpwd.controls_to_action(1, 0), route=0, seed=0)  # hard right
