@@ -2438,21 +2438,36 @@ def markdown_tables(summary: dict) -> str:
     return "\n".join(out)
 
 
-def train_wall_clock(runs: str | Path) -> dict:
+def machine_label(argv_json: dict) -> str:
+    """One line naming the CPU a run timed on, whether it has bf16 units, the precision and threads it ran."""
+    m, pr = argv_json.get("machine", {}), argv_json.get("precision", {})
+    flags = m.get("cpu_bf16_flags") or []
+    units = f"bf16 units ({', '.join(flags)})" if flags else "no bf16 units"
+    return (f"{m.get('cpu_model', 'unknown CPU')}, {units}, {'bf16' if pr.get('bf16') else 'fp32'}, "
+            f"{m.get('torch_threads', '?')} torch thread(s)")
+
+
+def train_wall_clock(runs: str | Path) -> tuple[dict, dict]:
     """wall[task][method] = {seed: training wall clock in s} of every evaluated run: the last `wall_s` of its
-    metrics.jsonl (it includes any time the process was stopped, and not the evaluation)."""
+    metrics.jsonl (it includes any time the process was stopped, and not the evaluation); and
+    machines[machine_label] = runs timed on it, from each run's argv.json."""
     wall: dict = {}
+    machines: dict = {}
     order = {m: i for i, m in enumerate(METHOD_NAMES)}
     for ev in sorted(resolve(runs).glob("*/*/seed*/eval.json"), key=lambda p: (p.parts[-4], order.get(p.parts[-3], 99), p)):
         rows = [json.loads(l) for l in (ev.parent / "metrics.jsonl").read_text().splitlines() if '"wall_s"' in l]
         if rows:
             task, method, seed = ev.parts[-4], ev.parts[-3], ev.parts[-2]
             wall.setdefault(task, {}).setdefault(method, {})[seed] = max(r["wall_s"] for r in rows)
-    return wall
+            argv = ev.parent / "argv.json"
+            label = machine_label(json.loads(argv.read_text())) if argv.exists() else "unknown machine (no argv.json)"
+            machines[label] = machines.get(label, 0) + 1
+    return wall, machines
 
 
-def wall_clock_table(wall: dict) -> str:
-    """Markdown: minutes per run (mean ± std over seeds) for each task x method, and the hours of all runs."""
+def wall_clock_table(wall: dict, machines: dict) -> str:
+    """Markdown: minutes per run (mean ± std over seeds) for each task x method, the hours of all runs, and
+    the machines they were timed on (a timing means little without its CPU)."""
     out = ["### Training wall clock (min per run)\n", "| Task | Method | runs | min per run | total [h] |", "|---|---|---|---|---|"]
     for task, methods in wall.items():
         for m, seeds in methods.items():
@@ -2460,8 +2475,9 @@ def wall_clock_table(wall: dict) -> str:
             out.append(f"| {task} | {METHOD_NAMES.get(m, m)} | {len(seeds)} | {ms['mean']:.1f} ± {ms['std']:.1f} | "
                        f"{sum(seeds.values()) / 3600:.2f} |")
     total = [v for methods in wall.values() for seeds in methods.values() for v in seeds.values()]
-    out.append(f"\nAll {len(total)} runs: {sum(total) / 3600:.2f} h of training wall clock.\n")
-    return "\n".join(out)
+    out.append(f"\nAll {len(total)} runs: {sum(total) / 3600:.2f} h of training wall clock, timed on:\n")
+    out += [f"- {label}: {n} run(s)" for label, n in machines.items()]
+    return "\n".join(out) + "\n"
 
 
 def plot_report(runs: Path, summary: dict, out: Path) -> list[Path]:
@@ -2551,7 +2567,7 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
         raise RpwdError(f"no eval.json under {runs}/<task>/<method>/seed*/; run --stage eval first")
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    (out / "tables.md").write_text(markdown_tables(summary) + "\n" + wall_clock_table(train_wall_clock(runs)))
+    (out / "tables.md").write_text(markdown_tables(summary) + "\n" + wall_clock_table(*train_wall_clock(runs)))
     plot_report(runs, summary, out)
     plot_headline(summary, out)
     if (out / "runs").resolve() != runs:

@@ -718,6 +718,8 @@ def test_report_aggregates_across_seeds(tmp_path):
         _fake_run(runs, "lane", "sparse_d", seed, a, b)
     _fake_run(runs, "lane", "sparse", 0, 10.0, 0.0)
     (runs / "lane" / "sparse" / "seed0" / "checkpoint.pt").write_bytes(b"big")
+    (runs / "lane" / "sparse" / "seed0" / "argv.json").write_text(json.dumps(
+        {"machine": {"cpu_model": "Test Xeon", "cpu_bf16_flags": [], "torch_threads": 1}, "precision": {"bf16": False}}))
     summary = rpwd.report(runs, tmp_path / "results")
     node = summary["lane"]["sparse_d"]
     assert node["seen"]["success"] == {"mean": 90.0, "std": 10.0} and node["unseen"]["success"]["mean"] == 50.0
@@ -732,6 +734,9 @@ def test_report_aggregates_across_seeds(tmp_path):
     assert not list((tmp_path / "results" / "runs").rglob("checkpoint.pt"))
     # training wall clock: the last wall_s per run; sparse_d ran 1200 s and 2400 s -> 30 ± 10 min, 3 runs 1.33 h
     assert "| lane | Sparse + D (ours) | 2 | 30.0 ± 10.0 | 1.00 |" in md and "All 3 runs: 1.33 h" in md
+    # ... and the machines those timings came from, each with its bf16 units and precision
+    assert "- Test Xeon, no bf16 units, fp32, 1 torch thread(s): 1 run(s)" in md
+    assert "- unknown machine (no argv.json): 2 run(s)" in md
     assert "| lane | Sparse + D (ours) | 2 | 90.00 ± 10.00 | 45.00 ± 5.00 | 50.00 ± 10.00 | 25.00 ± 5.00 |" in md
 
 
