@@ -87,10 +87,13 @@ class EnvConfig:
     # Observation
     bev_size: int = 64  # H = W of the BEV (32 in the cpu preset, 128 in the paper preset)
     bev_metres: float = 40.0  # lane: side of the square view, a 20 m high camera with a 90 deg lens in CARLA
-    # overtake: 0.75 m a pixel at 32 px (1.25 m at 40 m), so the ego's place in its lane and the gap beside the
-    # lead show; the authors' camera (10 m up, 110 deg) saw about 28 m
-    ot_bev_metres: float = 24.0
-    bev_behind: float = 0.25  # fraction of the view behind the ego, so it sees more road ahead
+    bev_behind: float = 0.25  # lane: fraction of the view behind the ego, so it sees more road ahead
+    # overtake: the authors' camera (10 m up, 110 deg) saw about 28 m; 0.875 m a pixel at 32 px (1.25 m at 40 m),
+    # so the ego's place in its lane shows. 35% behind: the lead stays in view until 9.8 m behind the ego, past
+    # the 8 m at which the overtake counts and the pull back starts (at 25% of 24 m it left the view at 6 m),
+    # and 18.2 m ahead, before the passing window opens at ot_early_dist
+    ot_bev_metres: float = 28.0
+    ot_bev_behind: float = 0.35
     marking_width: float = 0.3  # painted line width (m); at least one pixel
     # Simulation
     control_hz: float = 10.0
@@ -125,7 +128,10 @@ class EnvConfig:
     ot_progress: float = 60.0  # per metre of progress along the route (authors' code: 60 per metre to the goal)
     ot_collision: float = 500.0  # paper; the authors' code used 50
     ot_stay: float = 0.3  # +-c / (0.5 + |dy|) lane-discipline shaping
-    ot_early_dist: float = 10.0  # lane changes with the lead further ahead than this are early
+    # lane changes with the lead further ahead than this are early (authors' code: 10 m). 16 m here: a lane
+    # change takes about 3 s at cruise, so from 10 m (1.4 s before bumper contact at the closing speed of
+    # 3.5 m/s) no pull-out clears the lead, and the window's reward for the passing lane came too late to learn
+    ot_early_dist: float = 16.0
     # True: in the passing window the lane to keep is the passing lane (authors' code: "penalize vehicle staying
     # in the lane when overtaking"), and the ot_centre pull into the lane to keep applies on every step.
     # False: the window is free of lane discipline and the pull starts past it
@@ -929,7 +935,8 @@ class DrivingEnv(gym.Env):
 
     def _obs(self, st: dict) -> dict:
         cfg = self.cfg
-        cls_map, frame = self.raster.view(self.ego.position, self.ego.heading, cfg.bev_size, cfg.bev_behind)
+        behind = cfg.bev_behind if self.route.lead is None else cfg.ot_bev_behind
+        cls_map, frame = self.raster.view(self.ego.position, self.ego.heading, cfg.bev_size, behind)
         if self.route.lead is not None:
             self.raster.draw_box(cls_map, frame, self.lead_pos, self.lead_heading, Vehicle.LENGTH, Vehicle.WIDTH)
         self.raster.draw_box(cls_map, frame, self.ego.position, self.ego.heading, Vehicle.LENGTH, Vehicle.WIDTH)

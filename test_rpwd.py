@@ -100,7 +100,7 @@ def test_overtake_dense_signs():
 
 
 def test_overtake_view_is_closer_than_the_lane_view():
-    """env.ot_bev_metres (24 m) against bev_metres (40 m): the same car covers more pixels at the same size."""
+    """env.ot_bev_metres (28 m) against bev_metres (40 m): the same car covers more pixels at the same size."""
     px = {}
     for task in rpwd.TASKS:
         obs, _ = rpwd.make_env(task, bev_size=32).reset(seed=0, options={"route": 0, "no_jitter": True})
@@ -260,10 +260,14 @@ def test_bev_is_semantic_and_egocentric(task, size):
     assert {tuple(p) for p in pix} <= palette  # no anti-aliasing: every pixel is one class
     present = {tuple(p) for p in pix}
     assert {(128, 64, 128), (157, 234, 50), (0, 0, 142), (0, 0, 0)} <= present
-    # the ego sits at the bottom-centre quarter and faces up: more road ahead than behind
+    # the ego sits in the centre column below the middle, (1 - behind) of the way down, and faces up (its box is
+    # taller than wide): more road ahead than behind
+    behind = env.cfg.bev_behind if task == "lane" else env.cfg.ot_bev_behind
     cls = (obs["bev"] == np.array([0, 0, 142])[:, None, None]).all(0)
     rows = np.flatnonzero(cls[:, size * 30 // 64:size * 34 // 64].any(1))
-    assert rows.min() > size * 40 / 64 and rows.max() < size * 56 / 64
+    cols = np.flatnonzero(cls[size // 2:].any(0))
+    assert behind < 0.5 and abs((rows.min() + rows.max() + 1) / 2 - (1 - behind) * size) <= 1.5
+    assert rows.max() - rows.min() > cols.max() - cols.min() and abs((cols.min() + cols.max() + 1) / 2 - size / 2) <= 1.5
 
 
 def test_same_seed_same_frames_and_infos():
@@ -1045,8 +1049,11 @@ def test_dense_overtake_reward_pays_passing_clearly_more_than_following():
         env = rpwd.make_env("overtake", split, "dense")
         for r in range(len(env.routes)):
             full = rpwd.run_episode(env, lambda o, i: rpwd.scripted_overtake_action(i), route=r, seed=0)["return"]
-            follow = rpwd.run_episode(env, lambda o, i: rpwd.scripted_follow_action(i), route=r, seed=0)["return"]
-            assert full > 1.3 * follow and follow > 0
+            # a follower that keeps outside the passing window (inside it the passing lane is the lane to keep)
+            follow = rpwd.run_episode(env, lambda o, i: rpwd.scripted_follow_action(i, keep=18.0), route=r, seed=0)
+            ram = rpwd.run_episode(env, lambda o, i: rpwd.scripted_overtake_action(i, pull_out=-1e9), route=r, seed=0)
+            assert follow["termination"] == "success" and ram["termination"] == "collision"
+            assert full > 1.3 * follow["return"] and follow["return"] > ram["return"] > 0
 
 
 def test_scripted_controllers_solve_both_splits_of_both_tasks():
