@@ -1,5 +1,6 @@
-# Named config blocks, merged in order: defaults -> presets[<preset>] -> tasks[<task>] -> methods[<method>],
-# then --set key=value. Every key must exist in rpwd.Config (unknown keys fail with a message).
+# Named config blocks, merged in order: defaults -> presets[<preset>] -> tasks[<task>] ->
+# presets[<preset>].tasks[<task>] (a setting of one preset for one task) -> methods[<method>], then --set key=value.
+# Every key must exist in rpwd.Config (unknown keys fail with a message).
 # The method table itself (what each method flag means) is rpwd.METHODS; a methods block here only
 # tunes that method's knobs.
 defaults:
@@ -28,6 +29,10 @@ presets:
     # replay holds the whole run, reset frames included)
     train: {env_steps: 20000, prefill: 2000, envs: 8, batch_size: 16, seq_len: 16, train_ratio: 24, replay_capacity: 30000,
             wm_lr: 3.0e-4, ac_lr: 3.0e-4, eval_every: 5000, eval_episodes: 12, log_every: 1000}
+    tasks:
+      # the overtake teachers that passed the lead began at 10 000-30 000 env steps, and the one that passed most
+      # (seed 1) passed in 92-100% from 25 000 on (results/variants/README.md)
+      overtake: {train: {env_steps: 30000}}
   # the paper's Tables wm-arch and ac-train, for a GPU
   paper:
     env: {bev_size: 128}

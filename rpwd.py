@@ -78,7 +78,7 @@ def check_choice(name: str, value: Any, choices) -> None:
 
 # =====================================================================================================
 # Config: typed dataclasses are the source of truth; configs.yaml holds named blocks merged in order
-# (defaults -> preset -> task -> method), then --set key=value overrides.
+# (defaults -> preset -> task -> the preset's block for that task -> method), then --set key=value overrides.
 # =====================================================================================================
 
 
@@ -142,6 +142,8 @@ class EnvConfig:
     # -c per step: following the lead to the goal takes twice the steps of passing it, and progress pays per
     # metre, not per second, so without this term following earns about as much as the full manoeuvre
     ot_time: float = 10.0
+    ot_return: float = 2.0  # the pull's c past the window: the pull back into the spawn lane after the pass
+    ot_goal: float = 0.0  # at the goal, which lies in the spawn lane (authors' code: +200 "destination reached")
     ot_exceed: float = 200.0
     ot_overtake: float = 200.0
     ot_overtake_ahead: float = 8.0  # m ahead of the lead ...
@@ -356,13 +358,19 @@ def parse_sets(pairs: list[str] | None) -> dict:
 
 def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
                 overrides: dict | list | None = None) -> Config:
-    """Merge configs.yaml blocks defaults -> preset -> task -> method, then overrides."""
+    """Merge configs.yaml blocks defaults -> preset -> task -> the preset's own block for that task
+    (presets.<preset>.tasks.<task>: a budget that belongs to one preset and one task) -> method, then overrides."""
     blocks = read_blocks()
     check_choice("preset", preset, blocks.get("presets", {}))
     check_choice("task", task, TASKS)
     check_choice("method", method, blocks.get("methods", {}))
-    data = merge(blocks.get("defaults", {}), blocks["presets"][preset] or {})
+    preset_block = dict(blocks["presets"][preset] or {})
+    preset_tasks = preset_block.pop("tasks", None) or {}
+    for name in preset_tasks:
+        check_choice(f"presets.{preset}.tasks", name, TASKS)
+    data = merge(blocks.get("defaults", {}), preset_block)
     data = merge(data, (blocks.get("tasks") or {}).get(task) or {})
+    data = merge(data, preset_tasks.get(task) or {})
     data = merge(data, {"method_cfg": dataclasses.asdict(METHODS[method])} if method in METHODS else {})
     data = merge(data, blocks["methods"][method] or {})
     data = merge(data, {"preset": preset, "task": task, "method": method})
@@ -731,7 +739,7 @@ def overtake_dense_terms(st: dict, cfg: EnvConfig) -> dict:
     else:  # +-c / (0.5 + |dy|) around the lane to keep: the spawn lane, or in the window the passing lane
         stay = cfg.ot_stay / (0.5 + dl) if dl < cfg.lane_width / 2 else -cfg.ot_stay
     # a pull into that lane proportional to the offset: past the window only, or with ot_pass_lane everywhere
-    centre = -cfg.ot_centre * min(dl, cfg.lane_width) if past or cfg.ot_pass_lane else 0.0
+    centre = -(cfg.ot_return if past else cfg.ot_centre) * min(dl, cfg.lane_width) if past or cfg.ot_pass_lane else 0.0
     return {
         "progress": cfg.ot_progress * st["ds"],
         "speed": (v - abs(st["v_par"] - v) - 2 * abs(st["v_perp"])) * cfg.ot_speed_scale,
@@ -743,6 +751,7 @@ def overtake_dense_terms(st: dict, cfg: EnvConfig) -> dict:
         "time": -cfg.ot_time,
         "exceed": cfg.ot_exceed * st["exceed_new"],
         "overtake": cfg.ot_overtake * st["overtaken_new"],
+        "goal": cfg.ot_goal * st["success"],
     }
 
 

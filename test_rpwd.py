@@ -91,6 +91,12 @@ def test_overtake_dense_signs():
     assert [b["lane_centre"] for b in back] == sorted(b["lane_centre"] for b in back)  # pulls all the way in
     assert back[-1]["lane_centre"] == 0
     assert f(lead_gap=-5.0, spawn_offset=4.0, overtaken=True)["lane_centre"] < 0  # overtaken: window closed
+    # the pull back past the window has its own coefficient; the goal (in the spawn lane) its own bonus
+    ret = rpwd.EnvConfig(ot_return=6.0, ot_goal=200.0)
+    h = lambda **kw: rpwd.overtake_dense_terms(step_state(**kw), ret)
+    assert h(lead_gap=-20.0, spawn_offset=3.0)["lane_centre"] == -18.0 and h(lead_gap=30.0, spawn_offset=1.0)["lane_centre"] == -2.0
+    assert h(lead_gap=3.0, spawn_offset=3.0)["lane_centre"] == -2.0  # in the window: ot_centre, to the passing lane
+    assert h(success=True)["goal"] == 200.0 and h()["goal"] == 0 and f(success=True)["goal"] == CFG.ot_goal
     # the former defaults: no discipline in the window, the pull only past it, leaving the road free
     old = rpwd.EnvConfig(ot_pass_lane=False, ot_off_band=0.0)
     g = lambda **kw: rpwd.overtake_dense_terms(step_state(**kw), old)
@@ -662,6 +668,21 @@ def test_her_replay_yields_k_plus_one_sequences_per_draw():
             t_s = int(np.flatnonzero(row["reward"])[0])
             assert row["is_terminal"][t_s] == 1 and np.all(row["mask"][t_s + 1:] == 0)
             assert np.all(row["desired_goal"] == row["desired_goal"][0])
+
+
+def test_a_preset_can_hold_a_block_for_one_task(monkeypatch):
+    """presets.<p>.tasks.<t> merges after the task block, for that preset and task only; a task name it does
+    not know fails in one line."""
+    blocks = rpwd.read_blocks()
+    fake = {**blocks, "presets": {**blocks["presets"], "cpu": {**blocks["presets"]["cpu"],
+                                                              "tasks": {"overtake": {"train": {"env_steps": 1234}}}}}}
+    monkeypatch.setattr(rpwd, "read_blocks", lambda: fake)
+    assert rpwd.load_config("cpu", "overtake").train.env_steps == 1234
+    assert rpwd.load_config("cpu", "lane").train.env_steps != 1234 != rpwd.load_config("smoke", "overtake").train.env_steps
+    assert rpwd.load_config("cpu", "overtake", overrides=["train.env_steps=7"]).train.env_steps == 7
+    fake["presets"]["cpu"]["tasks"] = {"overtak": {}}
+    with pytest.raises(rpwd.RpwdError, match="unknown presets.cpu.tasks 'overtak'"):
+        rpwd.load_config("cpu", "lane")
 
 
 def test_method_table_is_complete_and_matches_configs():
