@@ -729,7 +729,7 @@ def overtake_dense_terms(st: dict, cfg: EnvConfig) -> dict:
     """Paper: progress and speed along the lane, low-speed, collision, lane discipline, exceed/overtake."""
     v = cfg.ot_speed_target
     dy = abs(st["spawn_offset"])
-    # passing window: from ot_early_dist behind the lead to ot_overtake_ahead past it (authors' window)
+    # passing window: from ot_early_dist behind the lead to ot_overtake_ahead past it (authors': 10 m and 8 m)
     gap = st["lead_gap"]
     passing = -cfg.ot_overtake_ahead < gap < cfg.ot_early_dist and not st["overtaken"]
     past = gap <= -cfg.ot_overtake_ahead or st["overtaken"]
