@@ -798,7 +798,10 @@ class DrivingEnv(gym.Env):
         cfg = self.cfg
         self.render_mode = render_mode
         self.routes = make_routes(task, split, cfg.lane_width)
-        mpp = (cfg.bev_metres if task == "lane" else cfg.ot_bev_metres) / cfg.bev_size
+        # each task's view (side in metres, fraction behind the ego), chosen once here
+        metres, self.view_behind = ((cfg.bev_metres, cfg.bev_behind) if task == "lane"
+                                    else (cfg.ot_bev_metres, cfg.ot_bev_behind))
+        mpp = metres / cfg.bev_size
         self.rasters = [Raster(r, mpp, cfg.marking_width, cfg.lane_width) for r in self.routes]
         n = cfg.bev_size
         self.observation_space = spaces.Dict({
@@ -944,8 +947,7 @@ class DrivingEnv(gym.Env):
 
     def _obs(self, st: dict) -> dict:
         cfg = self.cfg
-        behind = cfg.bev_behind if self.route.lead is None else cfg.ot_bev_behind
-        cls_map, frame = self.raster.view(self.ego.position, self.ego.heading, cfg.bev_size, behind)
+        cls_map, frame = self.raster.view(self.ego.position, self.ego.heading, cfg.bev_size, self.view_behind)
         if self.route.lead is not None:
             self.raster.draw_box(cls_map, frame, self.lead_pos, self.lead_heading, Vehicle.LENGTH, Vehicle.WIDTH)
         self.raster.draw_box(cls_map, frame, self.ego.position, self.ego.heading, Vehicle.LENGTH, Vehicle.WIDTH)
