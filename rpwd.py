@@ -1069,6 +1069,21 @@ def scripted_follow_action(info: dict, keep: float = 12.0) -> int:
     return lane if info["lead_gap"] > keep else controls_to_action(0, lane % 5)
 
 
+def overtake_drivers(lane_width: float = 4.0) -> dict:
+    """Named scripted behaviours on the overtake task, each a policy(obs, info), for auditing the dense
+    reward (reward_audit): a teacher learns whichever of them the discounted reward ranks first."""
+    return {
+        "full": lambda o, i: scripted_overtake_action(i, lane_width),  # pass and return 8 m ahead
+        "pass_and_stay": lambda o, i: scripted_overtake_action(i, lane_width, pull_in=1e9),
+        # on the lane marking the whole route: squeezes past the swinging lead without a lane change (a
+        # teacher found this at the pull of 2 per metre)
+        "straddle": lambda o, i: scripted_lane_action(i, offset=i["spawn_offset"] - lane_width / 2),
+        "follow": lambda o, i: scripted_follow_action(i, keep=18.0),  # behind the lead, outside the window
+        "ram": lambda o, i: scripted_overtake_action(i, lane_width, pull_out=-1e9),  # cruise into its back
+        "stand_still": lambda o, i: controls_to_action(0, STEERS.index(0.0)),
+    }
+
+
 def scripted_action(task: str, info: dict) -> int:
     return scripted_lane_action(info) if task == "lane" else scripted_overtake_action(info)
 
@@ -2694,14 +2709,15 @@ def _time_steps(env, n: int, rng, act) -> float:
     return (time.perf_counter() - t) / n
 
 
-def explore(tasks=TASKS, episodes: int = 300, seed: int = 0) -> dict:
+def explore(tasks=TASKS, episodes: int = 300, seed: int = 0, **overrides) -> dict:
     """How often a uniformly random driver (the prefill policy) meets the sparse goal: whether a sparse
-    student can learn at all. Per task and split: success %, distance driven, episode length, terminations."""
+    student can learn at all. Per task and split: success %, distance driven, episode length, terminations.
+    With overtake, also the dense reward's audit of scripted behaviours (reward_audit). overrides: EnvConfig."""
     out = {"policy": "uniform over the 10 actions (the prefill policy is the same)", "episodes": episodes,
-           "seed": seed, "tasks": {}}
+           "seed": seed, "env_overrides": overrides, "tasks": {}}
     for task in tasks:
         for split in SPLITS:
-            env, rng = make_env(task, split, "sparse"), np.random.default_rng(seed)
+            env, rng = make_env(task, split, "sparse", **overrides), np.random.default_rng(seed)
             eps = [run_episode(env, lambda o, i: int(rng.integers(10)), seed=seed * 1_000_003 + e) for e in range(episodes)]
             dist = np.array([sum(i["distance"] for i in ep["infos"][1:]) for ep in eps])
             steps = np.array([len(ep["infos"]) - 1 for ep in eps])
@@ -2720,6 +2736,24 @@ def explore(tasks=TASKS, episodes: int = 300, seed: int = 0) -> dict:
             out["tasks"].setdefault(task, {})[split] = row
             print(f"explore {task}/{split}: success {row['success']:.1f}% over {episodes} episodes, "
                   f"distance mean {row['distance_m']['mean']} m", file=sys.stderr)
+    if "overtake" in tasks:
+        out["reward_audit"] = {split: reward_audit(split, TrainConfig.gamma, **overrides) for split in SPLITS}
+    return out
+
+
+def reward_audit(split: str = "train", gamma: float = 0.997, **overrides) -> dict:
+    """What each scripted overtake behaviour (overtake_drivers) earns under the dense reward, one episode per
+    route: mean return, mean discounted return sum_t gamma^t r_t (what the agent maximises; 0.997 = 1 - 1/333),
+    and success / overtaken %. overrides are EnvConfig fields, to audit a reward before training on it."""
+    env = make_env("overtake", split, "dense", **overrides)
+    out = {}
+    for name, drive in overtake_drivers(env.cfg.lane_width).items():
+        eps = [run_episode(env, drive, route=r, seed=0) for r in range(len(env.routes))]
+        disc = [sum(gamma ** t * i["reward_dense"] for t, i in enumerate(ep["infos"][1:])) for ep in eps]
+        out[name] = {"return": round(float(np.mean([ep["return"] for ep in eps])), 1),
+                     "discounted": round(float(np.mean(disc)), 1),
+                     "success": 100.0 * float(np.mean([ep["success"] for ep in eps])),
+                     "overtaken": 100.0 * float(np.mean([ep["infos"][-1]["overtaken"] for ep in eps]))}
     return out
 
 
@@ -2742,6 +2776,15 @@ def tasks_markdown(ex: dict) -> str:
             ends = ", ".join(f"{k} {v}" for k, v in row["terminations"].items())
             out.append(f"| {task} | {SPLIT_NAMES[split]} | {row['success']:.1f} | {d['mean']} / {d['p90']} / {d['max']} | "
                        f"{row['steps']['mean']} | {ends} |")
+    if "reward_audit" in ex:
+        out += ["\n### What scripted overtake drivers earn under the dense reward (`rpwd.reward_audit`)\n",
+                "One episode per route; discounted: sum of 0.997^t r_t, what the agent maximises.\n",
+                "| driver | " + " | ".join(f"{SPLIT_NAMES[s]}: return / discounted / success % / overtaken %" for s in SPLITS) + " |",
+                "|---|" + "---|" * len(SPLITS)]
+        for name in ex["reward_audit"][SPLITS[0]]:
+            cells = [ex["reward_audit"][s][name] for s in SPLITS]
+            out.append(f"| {name} | " + " | ".join(f"{c['return']:.0f} / {c['discounted']:.0f} / {c['success']:.0f} / "
+                                                   f"{c['overtaken']:.0f}" for c in cells) + " |")
     return "\n".join(out) + "\n"
 
 
@@ -3044,7 +3087,11 @@ def main(argv=None) -> int:
         elif args.stage == "notebook":
             print(f"wrote the outputs of {run_notebook()}")
         elif args.stage == "explore":
-            res = explore((args.task,) if args.task else TASKS, episodes=args.episodes or 300, seed=args.seed)
+            sets = parse_sets(args.set)
+            if set(sets) - {"env"}:
+                raise RpwdError(f"explore takes only env.* settings, got {', '.join(sorted(set(sets) - {'env'}))}")
+            res = explore((args.task,) if args.task else TASKS, episodes=args.episodes or 300, seed=args.seed,
+                          **sets.get("env", {}))
             res = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(), **res}
             path = resolve(args.out or "results") / "explore.json"
             path.parent.mkdir(parents=True, exist_ok=True)

@@ -124,13 +124,10 @@ def test_leaving_the_overtake_band_pays_its_penalty():
 def test_overtake_dense_rewards_the_full_manoeuvre():
     """Scripted episodes on one train route: the full overtake earns clearly more dense reward than
     passing and staying in the passing lane, which earns more than following the lead."""
-    env = rpwd.make_env("overtake", "train", "dense", seed=0)
-    pass_stay = lambda obs, info: rpwd.scripted_overtake_action(info, pull_in=1e9)
-    follow = lambda obs, info: rpwd.scripted_overtake_action(info, pull_out=-1e9)
-    full = rpwd.run_episode(env, lambda obs, info: rpwd.scripted_overtake_action(info), route=0, seed=0)
-    stay = rpwd.run_episode(env, pass_stay, route=0, seed=0)
+    env, drivers = rpwd.make_env("overtake", "train", "dense", seed=0), rpwd.overtake_drivers()
+    full, stay, ram = (rpwd.run_episode(env, drivers[k], route=0, seed=0) for k in ("full", "pass_and_stay", "ram"))
     assert full["infos"][-1]["success"] and stay["infos"][-1]["exceed"] and not stay["infos"][-1]["overtaken"]
-    assert full["return"] > stay["return"] + 300 > rpwd.run_episode(env, follow, route=0, seed=0)["return"] + 300
+    assert full["return"] > stay["return"] + 300 > ram["return"] + 300
 
 
 def test_sparse_reward_knobs():
@@ -1068,11 +1065,12 @@ def test_stricter_overtake_success_knob():
 def test_dense_overtake_reward_pays_passing_clearly_more_than_following():
     for split in rpwd.SPLITS:
         env = rpwd.make_env("overtake", split, "dense")
+        drivers = rpwd.overtake_drivers()
         for r in range(len(env.routes)):
-            full = rpwd.run_episode(env, lambda o, i: rpwd.scripted_overtake_action(i), route=r, seed=0)["return"]
-            # a follower that keeps outside the passing window (inside it the passing lane is the lane to keep)
-            follow = rpwd.run_episode(env, lambda o, i: rpwd.scripted_follow_action(i, keep=18.0), route=r, seed=0)
-            ram = rpwd.run_episode(env, lambda o, i: rpwd.scripted_overtake_action(i, pull_out=-1e9), route=r, seed=0)
+            full = rpwd.run_episode(env, drivers["full"], route=r, seed=0)["return"]
+            # the follower keeps outside the passing window (inside it the passing lane is the lane to keep)
+            follow = rpwd.run_episode(env, drivers["follow"], route=r, seed=0)
+            ram = rpwd.run_episode(env, drivers["ram"], route=r, seed=0)
             assert follow["termination"] == "success" and ram["termination"] == "collision"
             assert full > 1.3 * follow["return"] and follow["return"] > ram["return"] > 0
 
@@ -1094,8 +1092,15 @@ def test_explore_stage_writes_random_policy_statistics(tmp_path):
             assert 0.0 <= row["success"] <= 100.0 and sum(row["terminations"].values()) == 4
             assert row["distance_m"]["max"] >= row["distance_m"]["p90"] >= 0 and row["steps"]["mean"] > 0
     assert "overtaken" in ex["tasks"]["overtake"]["train"]
+    for split in rpwd.SPLITS:  # the dense reward's audit: the full manoeuvre ranks first, discounted
+        audit = ex["reward_audit"][split]
+        assert max(audit, key=lambda k: audit[k]["discounted"]) == "full" and audit["full"]["overtaken"] == 100.0
+        assert all(a["overtaken"] == 0.0 for k, a in audit.items() if k != "full")
+        assert audit["ram"]["success"] == audit["stand_still"]["success"] == 0.0 == audit["stand_still"]["overtaken"]
     md = (tmp_path / "tasks.md").read_text()
-    assert "| lane | train | lane-train-0 |" in md and "| overtake | unseen |" in md
+    assert "| lane | train | lane-train-0 |" in md and "| overtake | unseen |" in md and "| straddle |" in md
+    bad = cli("--stage", "explore", "--episodes", "1", "--task", "lane", "--set", "train.env_steps=5", "--out", str(tmp_path))
+    assert bad.returncode == 2 and "only env.*" in bad.stderr and "Traceback" not in bad.stderr
 
 
 # ----------------------------------------------------------------------------------------------------
