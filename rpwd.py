@@ -43,9 +43,11 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -1883,12 +1885,12 @@ class Agent(nn.Module):
 CKPT_FORMAT = 1
 RESUME_FREE_KEYS = {"out", "device", "teacher", "train.threads", "train.env_steps", "train.eval_every",
                     "train.eval_episodes", "train.log_every", "train.ckpt_every", "train.ckpt_minutes"}
-# one task's reward knobs never touch the other task's runs, so resuming ignores them; so does a knob added to
+# one task's reward and view knobs never touch the other task's runs, so resuming ignores them; so does a knob added to
 # the kit after the run was made, where it holds its default (the run behaved as that default)
 OTHER_TASK_KEYS = {
     "lane": {f"env.{f.name}" for f in dataclasses.fields(EnvConfig) if f.name.startswith(("ot_", "lead_"))},
     "overtake": {f"env.{f.name}" for f in dataclasses.fields(EnvConfig)
-                 if f.name.startswith("lane_") and f.name != "lane_width"},
+                 if f.name.startswith("lane_") and f.name != "lane_width"} | {"env.bev_metres", "env.bev_behind"},
 }
 
 
@@ -2141,6 +2143,17 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         mpath = rd / "metrics.jsonl"  # rows logged after the checkpoint are redone from here
         kept = [l for l in mpath.read_text().splitlines() if l and json.loads(l)["step"] <= st["step"]] if mpath.exists() else []
         mpath.write_text("".join(l + "\n" for l in kept))
+        # the run describes itself: config.yaml is what it now runs under (only resume-free keys can differ),
+        # argv.json keeps the first command and adds each resuming one
+        (rd / "config.yaml").write_text(cfg_yaml)
+        apath = rd / "argv.json"
+        try:
+            meta = json.loads(apath.read_text())
+        except (OSError, ValueError):  # missing or unreadable: the resuming command still gets recorded
+            meta = {}
+        meta.setdefault("resumed", []).append({"argv": argv if argv is not None else sys.argv, "at_env_step": st["step"],
+                                               "machine": machine_info(), "precision": precision_info(tr.bf16, cfg.device)})
+        apath.write_text(json.dumps(meta, indent=2))
         print(f"{label}: resuming from {ckpt_path} at env step {st['step']}, update {st['updates']}")
     else:
         (rd / "config.yaml").write_text(cfg_yaml)
@@ -2356,6 +2369,10 @@ def open_loop(agent: Agent, episode: dict, context: int = 5, horizon: int = 15) 
     episode: {"frames": [(3, H, W) uint8], "actions": [a_0, ...], "obs": [obs dicts]} as run_episode gives."""
     n = min(context + horizon, len(episode["obs"]))
     obs = episode["obs"][:n]
+    size, want = obs[0]["bev"].shape[-1], agent.cfg.env.bev_size
+    if size != want:
+        raise RpwdError(f"the episode's BEV is {size} px but the agent sees {want} px; make its env with the run's "
+                        f"env config: make_env(task, split, reward, **vars(cfg.env)) with cfg from load_agent")
     seq = {"bev": np.stack([o["bev"] for o in obs])[None], "flags": np.stack([o["flags"] for o in obs])[None],
            "goal": np.stack([o["goal"] for o in obs])[None], "action": np.array([[0] + list(episode["actions"][:n - 1])]),
            "is_first": np.eye(1, n, dtype=bool), "reward": np.zeros((1, n), np.float32)}
@@ -2664,29 +2681,48 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
         return report(out, results)
     sets = list(overrides or []) + [f"train.threads={max(1, (os.cpu_count() or 1) // jobs)}"]
     pending, running, done, failed = list(plan), {}, set(), []
-    while pending or running:
-        for cell in [c for c in pending if c[1] == "dense" or (c[0], "dense", c[2]) in done]:
-            if len(running) >= jobs or failed:
+    # a stopped matrix (Ctrl-C or SIGTERM) stops its running cells too, each keeping its last checkpoint,
+    # instead of leaving them training as orphans
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler) if threading.current_thread() is threading.main_thread() else None
+    try:
+        while pending or running:
+            for cell in [c for c in pending if c[1] == "dense" or (c[0], "dense", c[2]) in done]:
+                if len(running) >= jobs or failed:
+                    break
+                log = outp / cell[0] / cell[1] / f"seed{cell[2]}" / "log.txt"
+                log.parent.mkdir(parents=True, exist_ok=True)
+                code = (f"import sys, rpwd\ntry:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
+                        "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')\n"
+                        "except KeyboardInterrupt:\n    sys.exit('rpwd: interrupted; the last checkpoint is kept')")  # as the CLI
+                with open(log, "a") as f:
+                    proc = subprocess.Popen([sys.executable, "-c", code], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
+                running[cell] = (proc, time.time(), log)
+                pending.remove(cell)
+            if failed and not running:
                 break
-            log = outp / cell[0] / cell[1] / f"seed{cell[2]}" / "log.txt"
-            log.parent.mkdir(parents=True, exist_ok=True)
-            code = (f"import sys, rpwd\ntry:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
-                    "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')")  # one line, as the CLI's
-            with open(log, "a") as f:
-                proc = subprocess.Popen([sys.executable, "-c", code], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
-            running[cell] = (proc, time.time(), log)
-            pending.remove(cell)
-        if failed and not running:
-            break
-        time.sleep(0.5)
-        for cell, (proc, t0, log) in list(running.items()):
-            if proc.poll() is not None:
-                record(cell, t0, proc.returncode)
-                del running[cell]
-                if proc.returncode == 0:
-                    done.add(cell)
-                else:
-                    failed.append((cell, log))
+            time.sleep(0.5)
+            for cell, (proc, t0, log) in list(running.items()):
+                if proc.poll() is not None:
+                    record(cell, t0, proc.returncode)
+                    del running[cell]
+                    if proc.returncode == 0:
+                        done.add(cell)
+                    else:
+                        failed.append((cell, log))
+    except KeyboardInterrupt:
+        for proc, _, _ in running.values():
+            proc.send_signal(signal.SIGINT)
+        for cell, (proc, t0, _) in running.items():
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            record(cell, t0, proc.returncode)
+        raise
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     if failed:
         cell, log = failed[0]
         last = (log.read_text().strip().splitlines() or ["(no output)"])[-1]
@@ -2737,6 +2773,7 @@ def explore(tasks=TASKS, episodes: int = 300, seed: int = 0, **overrides) -> dic
             print(f"explore {task}/{split}: success {row['success']:.1f}% over {episodes} episodes, "
                   f"distance mean {row['distance_m']['mean']} m", file=sys.stderr)
     if "overtake" in tasks:
+        out["audit_gamma"] = TrainConfig.gamma
         out["reward_audit"] = {split: reward_audit(split, TrainConfig.gamma, **overrides) for split in SPLITS}
     return out
 
@@ -2778,7 +2815,8 @@ def tasks_markdown(ex: dict) -> str:
                        f"{row['steps']['mean']} | {ends} |")
     if "reward_audit" in ex:
         out += ["\n### What scripted overtake drivers earn under the dense reward (`rpwd.reward_audit`)\n",
-                "One episode per route; discounted: sum of 0.997^t r_t, what the agent maximises.\n",
+                f"One episode per route; discounted: sum of {ex.get('audit_gamma', TrainConfig.gamma)}^t r_t, what the agent "
+                "maximises.\n",
                 "| driver | " + " | ".join(f"{SPLIT_NAMES[s]}: return / discounted / success % / overtaken %" for s in SPLITS) + " |",
                 "|---|" + "---|" * len(SPLITS)]
         for name in ex["reward_audit"][SPLITS[0]]:

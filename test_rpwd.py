@@ -510,6 +510,19 @@ def test_kl_with_free_bits_and_balancing():
     assert torch.allclose(rpwd.kl_losses(post, prior, 1e6)[0], torch.full((3,), 1e6))
 
 
+def test_open_loop_needs_the_runs_view_size():
+    cfg = smoke_cfg()
+    agent = rpwd.Agent(cfg)
+    drive = lambda o, i: rpwd.scripted_action("lane", i)
+    ep = rpwd.run_episode(rpwd.make_env("lane", **vars(cfg.env)), drive, route=0, seed=0, frames=True)
+    ol = rpwd.open_loop(agent, ep, context=3, horizon=4)
+    n = cfg.env.bev_size
+    assert ol["real"].shape == ol["recon"].shape == (7, n, n, 3) and ol["recon"].dtype == np.uint8
+    other = rpwd.run_episode(rpwd.make_env("lane", bev_size=n // 2), drive, route=0, seed=0, frames=True)
+    with pytest.raises(rpwd.RpwdError, match=f"{n // 2} px but the agent sees {n} px"):
+        rpwd.open_loop(agent, other, context=3, horizon=4)
+
+
 def _batch(cfg, B=4, T=8, seed=0):
     env = rpwd.make_env(cfg.task, bev_size=cfg.env.bev_size)
     replay = rpwd.Replay(2000, env.observation_space["bev"].shape, seed)
@@ -842,6 +855,11 @@ def test_resume_after_kill(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "resuming" in r.stdout
     assert torch.load(ck, map_location="cpu", weights_only=True)["state"]["finished"]
+    rd = ck.parent  # the run describes itself: the first command, each resuming one, the config it now runs
+    meta = json.loads((rd / "argv.json").read_text())
+    assert "train.env_steps=2000" in meta["argv"] and [m["at_env_step"] for m in meta["resumed"]] == [step]
+    assert "train.env_steps=400" in meta["resumed"][0]["argv"]
+    assert yaml.safe_load((rd / "config.yaml").read_text())["train"]["env_steps"] == 400
 
 
 def test_resume_checks_only_the_knobs_that_touch_the_run(smoke_teacher):
@@ -1000,6 +1018,45 @@ def test_matrix_jobs_run_cells_in_parallel_with_the_serial_losses(tmp_path, monk
     argv = json.loads((a / "lane" / "sparse" / "seed1" / "argv.json").read_text())["argv"]
     assert argv[:9] == ["rpwd.py", "--stage", "student", "--method", "sparse", "--task", "lane", "--preset", "smoke"]
     assert rpwd.config_from_args(rpwd.parse_args(argv[1:]), "sparse").seed == 1  # the cell as one CLI command
+
+
+def _pids_naming(text: str) -> list[int]:
+    """Live processes whose command line holds `text` (Linux /proc), zombies excluded."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and text in (d / "cmdline").read_text() and " Z " not in (d / "stat").read_text():
+                pids.append(int(d.name))
+        except OSError:
+            pass
+    return pids
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads /proc")
+def test_stopping_the_matrix_stops_its_cells(tmp_path):
+    import signal
+    import time
+    out = tmp_path / "runs"
+    parent = subprocess.Popen([sys.executable, str(ROOT / "rpwd.py"), "--stage", "matrix", "--preset", "smoke",
+                               "--tasks", "lane", "--seeds", "0", "1", "--methods", "sparse", "--jobs", "2",
+                               "--out", str(out), "--set", "train.env_steps=100000"],
+                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    logs = [out / "lane" / "dense" / f"seed{s}" / "log.txt" for s in (0, 1)]
+    deadline = time.time() + 180
+    while time.time() < deadline and not all(l.exists() and "env steps" in l.read_text() for l in logs):
+        time.sleep(0.5)
+    cells = [p for p in _pids_naming(str(out)) if p != parent.pid]
+    assert len(cells) == 2  # both teachers are training
+    parent.send_signal(signal.SIGTERM)
+    _, err = parent.communicate(timeout=120)
+    assert parent.returncode == 130 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("rpwd: interrupted")
+    assert [p for p in cells if p in _pids_naming(str(out))] == []  # no orphan keeps training
+    rows = [json.loads(l) for l in (out / "matrix_log.jsonl").read_text().splitlines()]
+    assert sorted((r["method"], r["seed"]) for r in rows) == [("dense", 0), ("dense", 1)]
+    assert all(r["rc"] != 0 for r in rows)  # recorded as stopped, not done
+    for log in logs:
+        assert "Traceback" not in log.read_text() and "rpwd: interrupted" in log.read_text()
 
 
 def test_notebook_runs_top_to_bottom(tmp_path, monkeypatch):
