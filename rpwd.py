@@ -2664,7 +2664,7 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     unfinished ones resume, so it can be stopped and restarted at any time. jobs > 1 runs that many cells at
     once, each in its own process with cpu_count // jobs torch threads (two 2-thread trainings on 2 cores
     slow each other several times over), its output in <run>/log.txt; a student starts once its teacher is
-    done. Each cell's start and end go to <out>/matrix_log.jsonl."""
+    done. Each cell's start and end go to <out>/matrix_log.jsonl. Stopping the matrix stops its cells."""
     plan, outp = matrix_plan(seeds, tasks, methods), resolve(out)
     outp.mkdir(parents=True, exist_ok=True)
 
@@ -2683,7 +2683,8 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     pending, running, done, failed = list(plan), {}, set(), []
     # a stopped matrix (Ctrl-C or SIGTERM) stops its running cells too, each keeping its last checkpoint,
     # instead of leaving them training as orphans
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler) if threading.current_thread() is threading.main_thread() else None
+    in_main = threading.current_thread() is threading.main_thread()  # (signal handlers live there only)
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler) if in_main else None
     try:
         while pending or running:
             for cell in [c for c in pending if c[1] == "dense" or (c[0], "dense", c[2]) in done]:
@@ -2693,7 +2694,7 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                 log.parent.mkdir(parents=True, exist_ok=True)
                 code = (f"import sys, rpwd\ntry:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
                         "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')\n"
-                        "except KeyboardInterrupt:\n    sys.exit('rpwd: interrupted; the last checkpoint is kept')")  # as the CLI
+                        "except KeyboardInterrupt:\n    sys.exit('rpwd: interrupted; the last checkpoint is kept')")  # one line, as the CLI's
                 with open(log, "a") as f:
                     proc = subprocess.Popen([sys.executable, "-c", code], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
                 running[cell] = (proc, time.time(), log)
