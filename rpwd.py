@@ -2692,7 +2692,10 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                     break
                 log = outp / cell[0] / cell[1] / f"seed{cell[2]}" / "log.txt"
                 log.parent.mkdir(parents=True, exist_ok=True)
-                code = (f"import sys, rpwd\ntry:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
+                # SIGTERM, not SIGINT, stops a cell: a matrix started in the background (`&`, nohup) hands its
+                # children an ignored SIGINT
+                code = (f"import signal, sys, rpwd\nsignal.signal(signal.SIGTERM, signal.default_int_handler)\n"
+                        f"try:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
                         "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')\n"
                         "except KeyboardInterrupt:\n    sys.exit('rpwd: interrupted; the last checkpoint is kept')")  # one line, as the CLI's
                 with open(log, "a") as f:
@@ -2712,7 +2715,7 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                         failed.append((cell, log))
     except KeyboardInterrupt:
         for proc, _, _ in running.values():
-            proc.send_signal(signal.SIGINT)
+            proc.terminate()
         for cell, (proc, t0, _) in running.items():
             try:
                 proc.wait(timeout=60)
