@@ -2117,6 +2117,8 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     rng, her_rng = np.random.default_rng(cfg.seed), np.random.default_rng(cfg.seed + 7)  # actions, HER goals
     st = {"step": 0, "updates": 0, "episodes": 0, "resets": 0, "credit": 0.0, "wall": 0.0, "finished": False}
     cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
+    command = {"argv": argv if argv is not None else sys.argv, "machine": machine_info(),
+               "precision": precision_info(tr.bf16, cfg.device)}  # argv.json's record of this command
     if ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
         old, new = flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg))
@@ -2151,15 +2153,12 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             meta = json.loads(apath.read_text())
         except (OSError, ValueError):  # missing or unreadable: the resuming command still gets recorded
             meta = {}
-        meta.setdefault("resumed", []).append({"argv": argv if argv is not None else sys.argv, "at_env_step": st["step"],
-                                               "machine": machine_info(), "precision": precision_info(tr.bf16, cfg.device)})
+        meta.setdefault("resumed", []).append({**command, "at_env_step": st["step"]})
         apath.write_text(json.dumps(meta, indent=2))
         print(f"{label}: resuming from {ckpt_path} at env step {st['step']}, update {st['updates']}")
     else:
         (rd / "config.yaml").write_text(cfg_yaml)
-        (rd / "argv.json").write_text(json.dumps({"argv": argv if argv is not None else sys.argv,
-                                                  "machine": machine_info(),
-                                                  "precision": precision_info(tr.bf16, cfg.device)}, indent=2))
+        (rd / "argv.json").write_text(json.dumps(command, indent=2))
         (rd / "metrics.jsonl").write_text("")
         if teacher is not None and mc.init_from_teacher:  # ablation: start from the teacher's world model,
             sd = {k: v for k, v in teacher.wm.state_dict().items() if not k.startswith("reward.")}
