@@ -215,6 +215,12 @@ class TrainConfig:
     ckpt_every: int = 250  # updates between checkpoints (and one at the end) ...
     ckpt_minutes: float = 3.0  # ... and at most this much wall clock apart, so a kill loses minutes, not a run
     envs: int = 1  # environments stepped in one process with one batched policy forward per step
+    # teacher only (METHODS: demos): the first N of the envs are driven by the task's scripted driver, taking a
+    # uniformly random action with probability scripted_eps, so the teacher's replay holds a manoeuvre its own
+    # exploration may never find (the overtake's return to the spawn lane); its evaluations and train/success
+    # count only the agent's own episodes. A student never sees a scripted driver
+    scripted_envs: int = 0
+    scripted_eps: float = 0.3
     threads: int = 2
     # bf16 autocast of the network matmuls and convs: "auto" turns it on only where it is fast (a CPU with
     # AMX or AVX512-BF16, a CUDA device with bf16); without those units it is ~2.5x slower than fp32
@@ -230,6 +236,7 @@ class MethodConfig:
     init_from_teacher: bool = False  # ablation: start the world model from the teacher's weights
     policy_distill: bool = False  # ablation: KL(teacher actor || student actor) on replay states
     code_distill: bool = False  # the released code's extra imagination terms (see code_distill_losses)
+    demos: bool = False  # train.scripted_envs applies (the privileged teacher); a student's replay is its own
 
 
 @dataclass
@@ -277,7 +284,7 @@ class Config:
 
 # The method table: every flag and what it means. configs.yaml's `methods` blocks carry the same rows.
 METHODS = {
-    "dense": MethodConfig(reward="dense"),
+    "dense": MethodConfig(reward="dense", demos=True),
     "sparse": MethodConfig(reward="sparse"),
     "sparse_her": MethodConfig(reward="sparse", her=True),
     "sparse_d": MethodConfig(reward="sparse", distill=True),
@@ -384,6 +391,9 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     check_choice("train.bf16", cfg.train.bf16, BF16_CHOICES)
     if cfg.train.envs < 1:
         raise RpwdError(f"train.envs must be >= 1, got {cfg.train.envs}")
+    if not 0 <= cfg.train.scripted_envs < cfg.train.envs:  # at least one env for the agent's own episodes
+        raise RpwdError(f"train.scripted_envs must be in [0, train.envs - 1] = [0, {cfg.train.envs - 1}], "
+                        f"got {cfg.train.scripted_envs}")
     return cfg
 
 
@@ -1086,8 +1096,8 @@ def overtake_drivers(lane_width: float = 4.0) -> dict:
     }
 
 
-def scripted_action(task: str, info: dict) -> int:
-    return scripted_lane_action(info) if task == "lane" else scripted_overtake_action(info)
+def scripted_action(task: str, info: dict, lane_width: float = 4.0) -> int:
+    return scripted_lane_action(info) if task == "lane" else scripted_overtake_action(info, lane_width)
 
 
 def run_episode(env: DrivingEnv, policy, route: int | None = None, seed: int | None = None, frames: bool = False) -> dict:
@@ -2188,31 +2198,40 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     sums: dict[str, float] = {}
     n_sums, recent = 0, []
     obs, pstate, ep_ret = [None] * tr.envs, None, [0.0] * tr.envs
+    infos = [None] * tr.envs  # each env's last info: what a scripted driver reads
+    n_script = tr.scripted_envs if mc.demos else 0
     crossed = lambda every, before: st["step"] // every > before // every or st["step"] >= tr.env_steps
     while st["step"] < tr.env_steps:
         first = np.zeros(tr.envs, bool)
         for k, env in enumerate(envs):
             if obs[k] is None:
-                obs[k], info = env.reset(seed=cfg.seed * 100_003 + st["resets"])
+                obs[k], infos[k] = env.reset(seed=cfg.seed * 100_003 + st["resets"])
                 st["resets"] += 1
                 ep_ret[k], first[k] = 0.0, True
-                replay.add_step(obs[k], info, first=True, stream=k)
+                replay.add_step(obs[k], infos[k], first=True, stream=k)
         if st["step"] < tr.prefill:
             acts = rng.integers(10, size=tr.envs)
         else:
             if prog.phase != "train":
                 prog.start_phase("train", st["step"], st["updates"])
             acts, pstate = agent.act(stack_obs(obs), pstate, first)
+        if n_script:  # the scripted driver's actions replace the agent's there (and in its filter's prev action)
+            noise, random_acts = rng.random(n_script) < tr.scripted_eps, rng.integers(10, size=n_script)
+            for k in range(n_script):
+                acts[k] = random_acts[k] if noise[k] else scripted_action(cfg.task, infos[k], cfg.env.lane_width)
+            if pstate is not None:
+                pstate = (*pstate[:2], F.one_hot(torch.as_tensor(acts, device=agent.device), 10).float())
         before = st["step"]
         for k, env in enumerate(envs[:tr.env_steps - st["step"]]):  # the last round may step fewer envs
             o, r, term, trunc, info = env.step(int(acts[k]))
             st["step"] += 1
             ep_ret[k] += r
             replay.add_step(o, info, int(acts[k]), r, terminal=term, stream=k)
-            obs[k] = o
+            obs[k], infos[k] = o, info
             if term or trunc:
                 st["episodes"] += 1
-                recent = (recent + [(ep_ret[k], float(info["success"]))])[-20:]
+                if k >= n_script:  # the agent's own episodes only
+                    recent = (recent + [(ep_ret[k], float(info["success"]))])[-20:]
                 obs[k] = None
         st["credit"] += max(0, st["step"] - max(before, tr.prefill)) * tr.train_ratio / per_update
         while st["credit"] >= 1.0:

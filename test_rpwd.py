@@ -1285,6 +1285,32 @@ def test_batched_collection_fills_one_well_formed_stream_per_env(tmp_path):
     assert runs[0][1] == runs[1][1]  # and the same losses
 
 
+def test_scripted_envs_drive_only_the_teachers_first_envs(tmp_path, monkeypatch):
+    calls = []
+
+    def driver(task, info, lane_width=4.0):  # a fixed action, so its steps are recognisable in replay
+        calls.append(task)
+        return 3
+
+    monkeypatch.setattr(rpwd, "scripted_action", driver)
+    for method in ("dense", "sparse"):
+        cfg = smoke_cfg(tmp_path / method, method=method, train__envs=3, train__env_steps=240, train__prefill=60,
+                        train__train_ratio=4, train__eval_every=10_000, train__log_every=120,
+                        train__scripted_envs=1, train__scripted_eps=0.0)
+        calls.clear()
+        rd = rpwd.train(cfg)
+        replay = rpwd.Replay(cfg.train.replay_capacity, (3, 64, 64), 0, streams=3)
+        replay.load_state_dict(rpwd.load_checkpoint(rd / "checkpoint.pt")["replay"])
+        acts = [st["action"][~st["is_first"]] for st in _streams(replay)]
+        if method == "dense":  # the teacher: stream 0 is the driver's, prefill included; the others the agent's
+            assert len(calls) == len(acts[0]) == 80 and (acts[0] == 3).all()
+            assert all((a != 3).any() for a in acts[1:])
+        else:  # a student never sees a scripted driver
+            assert not calls and all((a != 3).any() for a in acts)
+    with pytest.raises(rpwd.RpwdError, match="train.scripted_envs"):
+        rpwd.load_config("smoke", "lane", "dense", {"train": {"envs": 2, "scripted_envs": 2}})
+
+
 def test_resume_from_a_time_based_checkpoint(tmp_path):
     args = [sys.executable, str(ROOT / "rpwd.py"), "--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path),
             "--set", "train.env_steps=800", "train.ckpt_every=1000000", "train.ckpt_minutes=0.002"]
