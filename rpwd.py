@@ -2051,8 +2051,11 @@ def aggregate(episodes: list[dict]) -> dict:
     for k in ("overtaken", "exceed"):
         if all(k in e for e in episodes):
             out[k] = 100.0 * float(np.mean([e[k] for e in episodes]))
-    if all("return" in e for e in episodes):
-        out["return"] = float(np.mean([e["return"] for e in episodes]))
+    # the critic's calibration: its value of the first state against the discounted return the episode then
+    # earned (both in env reward units). A critic that has converged for this policy matches it on average
+    for k in ("return", "value_t0", "disc_return"):
+        if all(k in e for e in episodes):
+            out[k] = float(np.mean([e[k] for e in episodes]))
     return out
 
 
@@ -2065,14 +2068,15 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
     (route, seed) per episode, handed to envs as they come free; an env with no job left idles. Returns
     run_episode-like dicts (infos, return) in job order."""
     queue, out = list(enumerate(jobs)), [None] * len(jobs)
-    cur = [None] * len(envs)  # per env: [job index, obs, infos, return]
+    cur = [None] * len(envs)  # per env: [job index, obs, infos, return, critic's V(s_0), sum_t gamma^t r_t]
     state, first = None, np.zeros(len(envs), bool)
+    gamma, scale = agent.cfg.train.gamma, agent.cfg.train.reward_scale
 
     def start(k: int) -> None:
         if queue:
             j, (route, seed) = queue.pop(0)
             obs, info = envs[k].reset(seed=seed, options={"route": route})
-            cur[k], first[k] = [j, obs, [info], 0.0], True
+            cur[k], first[k] = [j, obs, [info], 0.0, 0.0, 0.0], True
         else:
             cur[k] = None
 
@@ -2081,15 +2085,20 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
     idle = next(c[1] for c in cur if c is not None)  # an observation to feed idle envs
     while any(c is not None for c in cur):
         acts, state = agent.act(stack_obs([c[1] if c else idle for c in cur]), state, first.copy(), greedy)
+        if first.any():  # the critic's value of each new episode's first state, in env reward units
+            with torch.no_grad():
+                v0 = agent.twohot.decode(agent.critic(feat_of(state[0], state[1]))).cpu().numpy() / scale
+            for k in np.flatnonzero(first):
+                cur[k][4] = float(v0[k])
         first[:] = False
         for k, c in enumerate(cur):
             if c is None:
                 continue
             obs, r, term, trunc, info = envs[k].step(int(acts[k]))
-            c[1], c[3] = obs, c[3] + r
+            c[1], c[3], c[5] = obs, c[3] + r, c[5] + gamma ** (len(c[2]) - 1) * r
             c[2].append(info)
             if term or trunc:
-                out[c[0]] = {"infos": c[2], "return": c[3]}
+                out[c[0]] = {"infos": c[2], "return": c[3], "value_t0": c[4], "disc_return": c[5]}
                 start(k)
     return out
 
@@ -2104,8 +2113,8 @@ def policy_episodes(agent: Agent, cfg: Config, split: str, episodes: int | None,
     n = len(routes) if episodes is None else episodes
     envs += [make_env(cfg.task, split, cfg.method_cfg.reward, **env_kw) for _ in range(min(n, n_envs) - 1)]
     eps = run_policy_episodes(envs, agent, [(e % len(routes), seed + e) for e in range(n)], greedy)
-    return [{**episode_metrics(ep["infos"]), "return": ep["return"], "route": routes[e % len(routes)]}
-            for e, ep in enumerate(eps)]
+    return [{**episode_metrics(ep["infos"]), "return": ep["return"], "value_t0": ep["value_t0"],
+             "disc_return": ep["disc_return"], "route": routes[e % len(routes)]} for e, ep in enumerate(eps)]
 
 
 def train(cfg: Config, argv: list[str] | None = None) -> Path:
@@ -3124,7 +3133,8 @@ def main(argv=None) -> int:
             for sp, block in res["splits"].items():
                 agg = block["aggregate"]
                 print(f"{sp} ({agg['episodes']} episodes): " + ", ".join(f"{k} {agg[k]:.3g}" for k in
-                                                                       OVERTAKE_METRICS + ("greedy_success",) if k in agg))
+                                                                       OVERTAKE_METRICS + ("greedy_success",) if k in agg)
+                      + f"; critic V(s0) {agg['value_t0']:.4g} against discounted return {agg['disc_return']:.4g}")
             if args.video:
                 print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
             print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")

@@ -980,6 +980,26 @@ def test_eval_stage_and_video(smoke_teacher):
     assert 0.0 <= block["aggregate"]["greedy_success"] <= 100.0
 
 
+def test_evaluation_reports_the_critics_calibration():
+    cfg = smoke_cfg(train__gamma=0.9)
+    agent = rpwd.Agent(cfg)
+    with torch.no_grad():  # a critic that is not flat: its value depends on the state
+        agent.critic[-1].weight.normal_(0.0, 0.5)
+    env = rpwd.make_env("lane", "train", "dense", **vars(cfg.env))
+    torch.manual_seed(3)
+    ep = rpwd.run_policy_episodes([env], agent, [(0, 5)], greedy=False)[0]
+    r = [i["reward_dense"] for i in ep["infos"][1:]]
+    assert ep["disc_return"] == pytest.approx(sum(0.9 ** t * x for t, x in enumerate(r)), rel=1e-6)
+    torch.manual_seed(3)  # the same first step by hand: the posterior of the reset observation, then the critic
+    obs, _ = rpwd.make_env("lane", "train", "dense", **vars(cfg.env)).reset(seed=5, options={"route": 0})
+    _, (deter, stoch, _) = agent.act(rpwd.stack_obs([obs]), None, np.array([True]))
+    with torch.no_grad():
+        v0 = float(agent.twohot.decode(agent.critic(rpwd.feat_of(deter, stoch)))[0]) / cfg.train.reward_scale
+    assert ep["value_t0"] == pytest.approx(v0, rel=1e-5) and abs(v0) > 1e-3
+    agg = rpwd.aggregate([{**rpwd.episode_metrics(ep["infos"]), **ep}])
+    assert (agg["value_t0"], agg["disc_return"]) == (ep["value_t0"], ep["disc_return"])
+
+
 def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
     monkeypatch.setattr(rpwd, "MATRIX_METHODS", ("sparse",))
     monkeypatch.setattr(rpwd, "ABLATIONS", ())
