@@ -2066,7 +2066,8 @@ def stack_obs(obs: list[dict]) -> dict:
 def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]], greedy: bool = True) -> list[dict]:
     """Episodes of the agent's policy in parallel, one batched forward per step over every env. jobs: one
     (route, seed) per episode, handed to envs as they come free; an env with no job left idles. Returns
-    run_episode-like dicts (infos, return) in job order."""
+    run_episode-like dicts in job order: infos, return, the critic's value of the first state (value_t0) and
+    the discounted return sum_t gamma^t r_t (disc_return), both in env reward units."""
     queue, out = list(enumerate(jobs)), [None] * len(jobs)
     cur = [None] * len(envs)  # per env: [job index, obs, infos, return, critic's V(s_0), sum_t gamma^t r_t]
     state, first = None, np.zeros(len(envs), bool)
