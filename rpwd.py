@@ -3055,7 +3055,7 @@ def render_strip(task: str, split: str, route: int = 0, n_frames: int = 8, seed:
                  **overrides) -> np.ndarray:
     """A scripted episode's BEV frames, evenly spaced, side by side: (H*scale, n*(W*scale+2), 3) RGB."""
     env = make_env(task, split, "dense", **overrides)
-    ep = run_episode(env, lambda o, i: scripted_action(task, i), route=route, seed=seed, frames=True)
+    ep = run_episode(env, lambda o, i: scripted_action(task, i, env.cfg.lane_width), route=route, seed=seed, frames=True)
     idx = np.linspace(0, len(ep["frames"]) - 1, n_frames).round().astype(int)
     tiles = [np.kron(ep["frames"][i].transpose(1, 2, 0), np.ones((scale, scale, 1), np.uint8)) for i in idx]
     sep = np.full((tiles[0].shape[0], 2, 3), 255, np.uint8)
