@@ -2051,11 +2051,12 @@ def aggregate(episodes: list[dict]) -> dict:
     for k in ("overtaken", "exceed"):
         if all(k in e for e in episodes):
             out[k] = 100.0 * float(np.mean([e[k] for e in episodes]))
-    # the critic's calibration: its value of the first state against the discounted return the episode then
-    # earned (both in env reward units). A critic that has converged for this policy matches it on average
-    for k in ("return", "value_t0", "disc_return"):
-        if all(k in e for e in episodes):
-            out[k] = float(np.mean([e[k] for e in episodes]))
+    # the models' calibration (run_policy_episodes), in env reward units: a critic that has converged for this
+    # policy matches the discounted returns on average, a reward head that has learnt the reward the rewards
+    for k in ("return", "value_t0", "disc_return", "value_mean", "return_to_go_mean", "reward_pred", "reward_seen"):
+        vals = [e[k] for e in episodes if e.get(k) is not None]
+        if vals and all(k in e for e in episodes):
+            out[k] = float(np.mean(vals))
     return out
 
 
@@ -2066,10 +2067,14 @@ def stack_obs(obs: list[dict]) -> dict:
 def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]], greedy: bool = True) -> list[dict]:
     """Episodes of the agent's policy in parallel, one batched forward per step over every env. jobs: one
     (route, seed) per episode, handed to envs as they come free; an env with no job left idles. Returns
-    run_episode-like dicts in job order: infos, return, the critic's value of the first state (value_t0) and
-    the discounted return sum_t gamma^t r_t (disc_return), both in env reward units."""
+    run_episode-like dicts in job order: infos, return, and how well the agent's models know the episode, all
+    in env reward units: the critic's value of the first state (value_t0) against the discounted return
+    sum_t gamma^t r_t (disc_return); the critic's mean value over the states it acted in (value_mean) against
+    the mean discounted return-to-go from them (return_to_go_mean); the reward head's mean prediction on the
+    posteriors after the first (reward_pred) against the mean reward that came with those observations
+    (reward_seen; both None for a one-step episode)."""
     queue, out = list(enumerate(jobs)), [None] * len(jobs)
-    cur = [None] * len(envs)  # per env: [job index, obs, infos, return, critic's V(s_0), sum_t gamma^t r_t]
+    cur = [None] * len(envs)  # per env: the job's index, last obs, infos, rewards, critic values, reward predictions
     state, first = None, np.zeros(len(envs), bool)
     gamma, scale = agent.cfg.train.gamma, agent.cfg.train.reward_scale
 
@@ -2077,29 +2082,43 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
         if queue:
             j, (route, seed) = queue.pop(0)
             obs, info = envs[k].reset(seed=seed, options={"route": route})
-            cur[k], first[k] = [j, obs, [info], 0.0, 0.0, 0.0], True
+            cur[k], first[k] = {"job": j, "obs": obs, "infos": [info], "r": [], "v": [], "pred": []}, True
         else:
             cur[k] = None
 
+    def finish(c: dict) -> dict:
+        r, v = np.array(c["r"]), np.array(c["v"])  # r[t] came with obs t + 1; v[t] = V(s_t), t < len(r)
+        to_go = np.zeros(len(r))  # G_t = r[t] + gamma G_{t+1}
+        for t in reversed(range(len(r))):
+            to_go[t] = r[t] + gamma * (to_go[t + 1] if t + 1 < len(r) else 0.0)
+        pred = c["pred"]  # predictions for the rewards r[0 .. len(r) - 2] (the last obs is never acted on)
+        return {"infos": c["infos"], "return": float(r.sum()), "value_t0": float(v[0]), "disc_return": float(to_go[0]),
+                "value_mean": float(v.mean()), "return_to_go_mean": float(to_go.mean()),
+                "reward_pred": float(np.mean(pred)) if pred else None,
+                "reward_seen": float(r[:len(pred)].mean()) if pred else None}
+
     for k in range(len(envs)):
         start(k)
-    idle = next(c[1] for c in cur if c is not None)  # an observation to feed idle envs
+    idle = next(c["obs"] for c in cur if c is not None)  # an observation to feed idle envs
     while any(c is not None for c in cur):
-        acts, state = agent.act(stack_obs([c[1] if c else idle for c in cur]), state, first.copy(), greedy)
-        if first.any():  # the critic's value of each new episode's first state, in env reward units
-            with torch.no_grad():
-                v0 = agent.twohot.decode(agent.critic(feat_of(state[0], state[1]))).cpu().numpy() / scale
-            for k in np.flatnonzero(first):
-                cur[k][4] = float(v0[k])
-        first[:] = False
+        acts, state = agent.act(stack_obs([c["obs"] if c else idle for c in cur]), state, first.copy(), greedy)
+        with torch.no_grad():  # critic and reward head on the posteriors the actor just used
+            feat = feat_of(state[0], state[1])
+            v = agent.twohot.decode(agent.critic(feat)).cpu().numpy() / scale
+            pred = agent.twohot.decode(agent.wm.reward(feat)).cpu().numpy() / scale
+        was_first, first[:] = first.copy(), False  # start() below marks the next episodes' first steps
         for k, c in enumerate(cur):
             if c is None:
                 continue
+            c["v"].append(float(v[k]))
+            if not was_first[k]:  # the reward that came with this observation, as the world model predicts it
+                c["pred"].append(float(pred[k]))
             obs, r, term, trunc, info = envs[k].step(int(acts[k]))
-            c[1], c[3], c[5] = obs, c[3] + r, c[5] + gamma ** (len(c[2]) - 1) * r
-            c[2].append(info)
+            c["obs"] = obs
+            c["r"].append(float(r))
+            c["infos"].append(info)
             if term or trunc:
-                out[c[0]] = {"infos": c[2], "return": c[3], "value_t0": c[4], "disc_return": c[5]}
+                out[c["job"]] = finish(c)
                 start(k)
     return out
 
@@ -2114,8 +2133,8 @@ def policy_episodes(agent: Agent, cfg: Config, split: str, episodes: int | None,
     n = len(routes) if episodes is None else episodes
     envs += [make_env(cfg.task, split, cfg.method_cfg.reward, **env_kw) for _ in range(min(n, n_envs) - 1)]
     eps = run_policy_episodes(envs, agent, [(e % len(routes), seed + e) for e in range(n)], greedy)
-    return [{**episode_metrics(ep["infos"]), "return": ep["return"], "value_t0": ep["value_t0"],
-             "disc_return": ep["disc_return"], "route": routes[e % len(routes)]} for e, ep in enumerate(eps)]
+    return [{**episode_metrics(ep["infos"]), **{k: v for k, v in ep.items() if k != "infos"},
+             "route": routes[e % len(routes)]} for e, ep in enumerate(eps)]
 
 
 def train(cfg: Config, argv: list[str] | None = None) -> Path:
@@ -3135,7 +3154,10 @@ def main(argv=None) -> int:
                 agg = block["aggregate"]
                 print(f"{sp} ({agg['episodes']} episodes): " + ", ".join(f"{k} {agg[k]:.3g}" for k in
                                                                        OVERTAKE_METRICS + ("greedy_success",) if k in agg)
-                      + f"; critic V(s0) {agg['value_t0']:.4g} against discounted return {agg['disc_return']:.4g}")
+                      + f"; critic V(s0) {agg['value_t0']:.4g} against discounted return {agg['disc_return']:.4g},"
+                      f" mean V {agg['value_mean']:.4g} against return-to-go {agg['return_to_go_mean']:.4g}"
+                      + (f"; reward head {agg['reward_pred']:.4g} against {agg['reward_seen']:.4g} a step"
+                         if "reward_pred" in agg else ""))
             if args.video:
                 print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
             print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")

@@ -1000,6 +1000,39 @@ def test_evaluation_reports_the_critics_calibration():
     assert (agg["value_t0"], agg["disc_return"]) == (ep["value_t0"], ep["disc_return"])
 
 
+def test_evaluation_reports_the_models_along_the_episode():
+    cfg = smoke_cfg(train__gamma=0.9)
+    agent = rpwd.Agent(cfg)
+    with torch.no_grad():  # critic and reward head that depend on the state
+        agent.critic[-1].weight.normal_(0.0, 0.5)
+        agent.wm.reward[-1].weight.normal_(0.0, 0.5)
+    torch.manual_seed(4)
+    ep = rpwd.run_policy_episodes([rpwd.make_env("lane", "train", "dense", **vars(cfg.env))], agent, [(0, 6)])[0]
+    torch.manual_seed(4)  # the same greedy episode by hand, the critic and reward head on every posterior
+    env = rpwd.make_env("lane", "train", "dense", **vars(cfg.env))
+    obs, _ = env.reset(seed=6, options={"route": 0})
+    state, first, values, preds, rewards, done = None, np.array([True]), [], [], [], False
+    while not done:
+        a, state = agent.act(rpwd.stack_obs([obs]), state, first, greedy=True)
+        with torch.no_grad():  # in env reward units, as the evaluation reports them
+            feat = rpwd.feat_of(state[0], state[1])
+            values.append(float(agent.twohot.decode(agent.critic(feat))[0]) / cfg.train.reward_scale)
+            if not first[0]:
+                preds.append(float(agent.twohot.decode(agent.wm.reward(feat))[0]) / cfg.train.reward_scale)
+        first = np.array([False])
+        obs, r, term, trunc, _ = env.step(int(a[0]))
+        rewards.append(r)
+        done = term or trunc
+    assert len(rewards) > 2 and len(preds) == len(rewards) - 1
+    to_go = [sum(0.9 ** k * x for k, x in enumerate(rewards[t:])) for t in range(len(rewards))]
+    assert ep["value_mean"] == pytest.approx(np.mean(values), rel=1e-5)
+    assert ep["return_to_go_mean"] == pytest.approx(np.mean(to_go), rel=1e-6)
+    assert ep["reward_pred"] == pytest.approx(np.mean(preds), rel=1e-5) and abs(ep["reward_pred"]) > 1e-3
+    assert ep["reward_seen"] == pytest.approx(np.mean(rewards[:-1]), rel=1e-6)
+    agg = rpwd.aggregate([{**rpwd.episode_metrics(ep["infos"]), **ep}])
+    assert agg["reward_pred"] == ep["reward_pred"] and agg["return_to_go_mean"] == ep["return_to_go_mean"]
+
+
 def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
     monkeypatch.setattr(rpwd, "MATRIX_METHODS", ("sparse",))
     monkeypatch.setattr(rpwd, "ABLATIONS", ())
