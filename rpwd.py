@@ -2054,9 +2054,8 @@ def aggregate(episodes: list[dict]) -> dict:
     # the models' calibration (run_policy_episodes), in env reward units: a critic that has converged for this
     # policy matches the discounted returns on average, a reward head that has learnt the reward the rewards
     for k in ("return", "value_t0", "disc_return", "value_mean", "return_to_go_mean", "reward_pred", "reward_seen"):
-        vals = [e[k] for e in episodes if e.get(k) is not None]
-        if vals and all(k in e for e in episodes):
-            out[k] = float(np.mean(vals))
+        if all(k in e for e in episodes):
+            out[k] = float(np.mean([e[k] for e in episodes]))
     return out
 
 
@@ -2071,12 +2070,14 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
     in env reward units: the critic's value of the first state (value_t0) against the discounted return
     sum_t gamma^t r_t (disc_return); the critic's mean value over the states it acted in (value_mean) against
     the mean discounted return-to-go from them (return_to_go_mean); the reward head's mean prediction on the
-    posteriors after the first (reward_pred) against the mean reward that came with those observations
-    (reward_seen; both None for a one-step episode)."""
+    posteriors after the first, the last included (reward_pred), against the mean reward that came with those
+    observations (reward_seen)."""
     queue, out = list(enumerate(jobs)), [None] * len(jobs)
     cur = [None] * len(envs)  # per env: the job's index, last obs, infos, rewards, critic values, reward predictions
     state, first = None, np.zeros(len(envs), bool)
     gamma, scale = agent.cfg.train.gamma, agent.cfg.train.reward_scale
+    ends = {}  # env -> its episode, ended this step
+    rng_devices = [torch.device(agent.device).index or 0] if str(agent.device).startswith("cuda") else []
 
     def start(k: int) -> None:
         if queue:
@@ -2091,11 +2092,9 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
         to_go = np.zeros(len(r))  # G_t = r[t] + gamma G_{t+1}
         for t in reversed(range(len(r))):
             to_go[t] = r[t] + gamma * (to_go[t + 1] if t + 1 < len(r) else 0.0)
-        pred = c["pred"]  # predictions for the rewards r[0 .. len(r) - 2] (the last obs is never acted on)
         return {"infos": c["infos"], "return": float(r.sum()), "value_t0": float(v[0]), "disc_return": float(to_go[0]),
                 "value_mean": float(v.mean()), "return_to_go_mean": float(to_go.mean()),
-                "reward_pred": float(np.mean(pred)) if pred else None,
-                "reward_seen": float(r[:len(pred)].mean()) if pred else None}
+                "reward_pred": float(np.mean(c["pred"])), "reward_seen": float(r.mean())}  # pred[t]: for r[t]
 
     for k in range(len(envs)):
         start(k)
@@ -2118,8 +2117,18 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
             c["r"].append(float(r))
             c["infos"].append(info)
             if term or trunc:
-                out[c["job"]] = finish(c)
+                ends[k] = c
+        if ends:  # the reward head on the last observations too (a sparse reward comes only there)
+            idx = sorted(ends)
+            with torch.random.fork_rng(devices=rng_devices), torch.no_grad():  # leaves the policy's draws as they were
+                _, (d, z, _) = agent.act(stack_obs([ends[k]["obs"] for k in idx]), tuple(x[idx] for x in state),
+                                         np.zeros(len(idx), bool), greedy)
+                last = agent.twohot.decode(agent.wm.reward(feat_of(d, z))).cpu().numpy() / scale
+            for i, k in enumerate(idx):
+                ends[k]["pred"].append(float(last[i]))
+                out[ends[k]["job"]] = finish(ends[k])
                 start(k)
+            ends.clear()
     return out
 
 

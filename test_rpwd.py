@@ -1023,12 +1023,16 @@ def test_evaluation_reports_the_models_along_the_episode():
         obs, r, term, trunc, _ = env.step(int(a[0]))
         rewards.append(r)
         done = term or trunc
-    assert len(rewards) > 2 and len(preds) == len(rewards) - 1
+    with torch.random.fork_rng(devices=[]):  # and on the last observation
+        _, (d, z, _) = agent.act(rpwd.stack_obs([obs]), state, first, greedy=True)
+    with torch.no_grad():
+        preds.append(float(agent.twohot.decode(agent.wm.reward(rpwd.feat_of(d, z)))[0]) / cfg.train.reward_scale)
+    assert len(rewards) > 2 and len(preds) == len(rewards)
     to_go = [sum(0.9 ** k * x for k, x in enumerate(rewards[t:])) for t in range(len(rewards))]
     assert ep["value_mean"] == pytest.approx(np.mean(values), rel=1e-5)
     assert ep["return_to_go_mean"] == pytest.approx(np.mean(to_go), rel=1e-6)
     assert ep["reward_pred"] == pytest.approx(np.mean(preds), rel=1e-5) and abs(ep["reward_pred"]) > 1e-3
-    assert ep["reward_seen"] == pytest.approx(np.mean(rewards[:-1]), rel=1e-6)
+    assert ep["reward_seen"] == pytest.approx(np.mean(rewards), rel=1e-6)
     agg = rpwd.aggregate([{**rpwd.episode_metrics(ep["infos"]), **ep}])
     assert agg["reward_pred"] == ep["reward_pred"] and agg["return_to_go_mean"] == ep["return_to_go_mean"]
 
