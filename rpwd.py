@@ -2052,7 +2052,7 @@ def aggregate(episodes: list[dict]) -> dict:
         if all(k in e for e in episodes):
             out[k] = 100.0 * float(np.mean([e[k] for e in episodes]))
     # the models' calibration (run_policy_episodes), in env reward units: a critic that has converged for this
-    # policy matches the discounted returns on average, a reward head that has learnt the reward the rewards
+    # policy matches the discounted returns on average, a reward head that has learnt the reward the rewards received
     for k in ("return", "value_t0", "disc_return", "value_mean", "return_to_go_mean", "reward_pred", "reward_seen"):
         if all(k in e for e in episodes):
             out[k] = float(np.mean([e[k] for e in episodes]))
@@ -2089,12 +2089,12 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
 
     def finish(c: dict) -> dict:
         r, v = np.array(c["r"]), np.array(c["v"])  # r[t] came with obs t + 1; v[t] = V(s_t), t < len(r)
-        to_go = np.zeros(len(r))  # G_t = r[t] + gamma G_{t+1}
+        g, to_go = 0.0, np.zeros(len(r))  # G_t = r[t] + gamma G_{t+1}
         for t in reversed(range(len(r))):
-            to_go[t] = r[t] + gamma * (to_go[t + 1] if t + 1 < len(r) else 0.0)
+            g = to_go[t] = r[t] + gamma * g
         return {"infos": c["infos"], "return": float(r.sum()), "value_t0": float(v[0]), "disc_return": float(to_go[0]),
                 "value_mean": float(v.mean()), "return_to_go_mean": float(to_go.mean()),
-                "reward_pred": float(np.mean(c["pred"])), "reward_seen": float(r.mean())}  # pred[t]: for r[t]
+                "reward_pred": float(np.mean(c["pred"])), "reward_seen": float(r.mean())}  # pred[t] predicts r[t]
 
     for k in range(len(envs)):
         start(k)
@@ -3165,8 +3165,7 @@ def main(argv=None) -> int:
                                                                        OVERTAKE_METRICS + ("greedy_success",) if k in agg)
                       + f"; critic V(s0) {agg['value_t0']:.4g} against discounted return {agg['disc_return']:.4g},"
                       f" mean V {agg['value_mean']:.4g} against return-to-go {agg['return_to_go_mean']:.4g}"
-                      + (f"; reward head {agg['reward_pred']:.4g} against {agg['reward_seen']:.4g} a step"
-                         if "reward_pred" in agg else ""))
+                      f"; reward head {agg['reward_pred']:.4g} against {agg['reward_seen']:.4g} a step")
             if args.video:
                 print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
             print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")
