@@ -2052,7 +2052,8 @@ def aggregate(episodes: list[dict]) -> dict:
         if all(k in e for e in episodes):
             out[k] = 100.0 * float(np.mean([e[k] for e in episodes]))
     # the models' calibration (run_policy_episodes), in env reward units: a critic that has converged for this
-    # policy matches the discounted returns on average, a reward head that has learnt the reward the rewards received
+    # policy matches the discounted returns on average, and a reward head that has learnt the reward matches
+    # the rewards received
     for k in ("return", "value_t0", "disc_return", "value_mean", "return_to_go_mean", "reward_pred", "reward_seen"):
         if all(k in e for e in episodes):
             out[k] = float(np.mean([e[k] for e in episodes]))
@@ -2076,7 +2077,7 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
     cur = [None] * len(envs)  # per env: the job's index, last obs, infos, rewards, critic values, reward predictions
     state, first = None, np.zeros(len(envs), bool)
     gamma, scale = agent.cfg.train.gamma, agent.cfg.train.reward_scale
-    ends = {}  # env -> its episode, ended this step
+    to_env = lambda logits: agent.twohot.decode(logits).cpu().numpy() / scale  # a head's value in env units
     rng_devices = [torch.device(agent.device).index or 0] if str(agent.device).startswith("cuda") else []
 
     def start(k: int) -> None:
@@ -2103,8 +2104,8 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
         acts, state = agent.act(stack_obs([c["obs"] if c else idle for c in cur]), state, first.copy(), greedy)
         with torch.no_grad():  # critic and reward head on the posteriors the actor just used
             feat = feat_of(state[0], state[1])
-            v = agent.twohot.decode(agent.critic(feat)).cpu().numpy() / scale
-            pred = agent.twohot.decode(agent.wm.reward(feat)).cpu().numpy() / scale
+            v, pred = to_env(agent.critic(feat)), to_env(agent.wm.reward(feat))
+        ends = {}  # env -> its episode, if it ended this step
         was_first, first[:] = first.copy(), False  # start() below marks the next episodes' first steps
         for k, c in enumerate(cur):
             if c is None:
@@ -2123,12 +2124,11 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
             with torch.random.fork_rng(devices=rng_devices), torch.no_grad():  # leaves the policy's draws as they were
                 _, (d, z, _) = agent.act(stack_obs([ends[k]["obs"] for k in idx]), tuple(x[idx] for x in state),
                                          np.zeros(len(idx), bool), greedy)
-                last = agent.twohot.decode(agent.wm.reward(feat_of(d, z))).cpu().numpy() / scale
+                last = to_env(agent.wm.reward(feat_of(d, z)))
             for i, k in enumerate(idx):
                 ends[k]["pred"].append(float(last[i]))
                 out[ends[k]["job"]] = finish(ends[k])
                 start(k)
-            ends.clear()
     return out
 
 
