@@ -1,0 +1,84 @@
+"""Side by side: NM512/dreamerv3-torch's own WorldModel._train + ImagBehavior._train against rpwd's full update
+(rpwd.bench_agent_one), at rpwd.REFERENCE_SIZES, fp32, 2 threads, one fresh process per row, interleaved rounds,
+random data. Not part of the kit (nothing imports it) and none of the peer's code is in this repository: check the
+peer out yourself at the commit the rows name and point NM512_DIR at it.
+
+    git clone https://github.com/NM512/dreamerv3-torch /tmp/nm512 && git -C /tmp/nm512 checkout 6ef8646
+    NM512_DIR=/tmp/nm512 python results/bench/nm512_side_by_side.py all 5 > side_by_side.json
+
+It needs nothing beyond requirements.txt: the peer's tensorboard import is stubbed (no logging happens here)."""
+import json, os, subprocess, sys, time, statistics
+from pathlib import Path
+ROW = sys.argv[1] if len(sys.argv) > 1 else "all"
+NM = os.environ.get("NM512_DIR", "/tmp/nm512")
+KIT = str(Path(__file__).resolve().parents[2])  # the repository root, where rpwd.py lies
+
+def nm512_once(repeats=3):
+    import types, numpy as np, torch
+    sys.modules["torch.utils.tensorboard"] = types.SimpleNamespace(SummaryWriter=object)
+    sys.path.insert(0, NM)
+    import yaml, models, tools
+    torch.set_num_threads(2); torch.manual_seed(0)
+    def num(v):  # YAML 1.1 reads 1e-4 as a string; NM512 converts its config the same way
+        if isinstance(v, dict): return {k: num(x) for k, x in v.items()}
+        if isinstance(v, str):
+            try: return float(v)
+            except ValueError: return v
+        return v
+    cfg = num(yaml.safe_load(open(f"{NM}/configs.yaml"))["defaults"])
+    cfg.update(size=[64, 64], dyn_deter=256, dyn_hidden=256, dyn_stoch=16, dyn_discrete=16, units=256,
+               batch_size=16, batch_length=32, imag_horizon=15, device="cpu", compile=False, precision=32, num_actions=10)
+    cfg["encoder"] = {**cfg["encoder"], "cnn_depth": 16}
+    cfg["decoder"] = {**cfg["decoder"], "cnn_depth": 16}
+    cfg["actor"] = {**cfg["actor"], "dist": "onehot", "std": "none"}
+    c = types.SimpleNamespace(**cfg)
+    import gymnasium as gym
+    obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8),
+                                 "is_first": gym.spaces.Box(0, 1, (1,), np.uint8), "is_terminal": gym.spaces.Box(0, 1, (1,), np.uint8)})
+    act_space = gym.spaces.Discrete(10)
+    wm = models.WorldModel(obs_space, act_space, 0, c)
+    beh = models.ImagBehavior(c, wm)
+    rng = np.random.default_rng(0)
+    B, T = 16, 32
+    data = {"image": rng.integers(0, 255, (B, T, 64, 64, 3)).astype(np.uint8),
+            "action": np.eye(10, dtype=np.float32)[rng.integers(0, 10, (B, T))],
+            "reward": rng.normal(size=(B, T)).astype(np.float32),
+            "is_first": np.zeros((B, T), np.float32), "is_terminal": np.zeros((B, T), np.float32),
+            "discount": np.ones((B, T), np.float32)}
+    data["is_first"][:, 0] = 1
+    reward = lambda f, s, a: wm.heads["reward"](wm.dynamics.get_feat(s)).mode()
+    def step():
+        post, context, mets = wm._train(data)
+        beh._train(post, reward)
+    step()  # warm-up
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter(); step(); ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+def rpwd_once(repeats=3):
+    sys.path.insert(0, KIT)
+    import rpwd
+    r = rpwd.bench_agent_one("cpu", repeats, rpwd.REFERENCE_SIZES + ["train.bf16=false"])
+    return r["full_update_s"]
+
+if ROW == "nm512":
+    print(json.dumps(nm512_once())); sys.exit()
+if ROW == "rpwd":
+    print(json.dumps(rpwd_once())); sys.exit()
+if not Path(NM, "models.py").exists():
+    sys.exit(f"error: NM512_DIR={NM} holds no dreamerv3-torch checkout (see this file's docstring)")
+rows = {"NM512/dreamerv3-torch@6ef8646 fp32, reference sizes": "nm512", "rpwd fp32, reference sizes": "rpwd"}
+rounds = {k: [] for k in rows}
+for r in range(int(sys.argv[2]) if len(sys.argv) > 2 else 3):
+    for name, row in rows.items():
+        out = subprocess.run([sys.executable, __file__, row], capture_output=True, text=True)
+        if out.returncode: print(out.stderr[-2000:]); sys.exit(1)
+        rounds[name].append(round(json.loads(out.stdout.strip().splitlines()[-1]), 4))
+        print(name, rounds[name][-1], flush=True)
+sys.path.insert(0, KIT); import rpwd
+med = {k: statistics.median(v) for k, v in rounds.items()}
+base = med["NM512/dreamerv3-torch@6ef8646 fp32, reference sizes"]
+print(json.dumps({"command": "python results/bench/nm512_side_by_side.py " + " ".join(sys.argv[1:]), "what": "Interleaved rounds, one process per row: NM512/dreamerv3-torch (its own _train methods, fp32) against rpwd's full update at the reference sizes (fp32)",
+                  "date": time.strftime("%Y-%m-%d %H:%M"), "machine": rpwd.machine_info(), "reference_sizes": rpwd.REFERENCE_SIZES,
+                  "rounds_s": rounds, "median_s": med, "speedup_vs_nm512_fp32": {k: round(base / v, 2) for k, v in med.items()}}, indent=1))
