@@ -262,7 +262,9 @@ class DistillConfig:
 class HerConfig:
     k: int = 4  # relabelled copies per sampled sequence
     horizon: int = 5  # future window; 0 means any later step of the episode (authors' code)
-    min_goal_dist: float = 0.0  # relabel only with goals at least this far (m) from the start step; 0: paper's HER
+    # relabel only with goals at least this far (m) from the start step, masking out a copy whose window holds
+    # none (logged as her/used); 0: the paper's HER. At cruise the car covers 0.55 m a step, 2.8 m in 5
+    min_goal_dist: float = 0.0
 
 
 @dataclass
@@ -1010,9 +1012,11 @@ def her_relabel(seq: dict, k: int = 4, horizon: int | None = 5, rng: np.random.G
     strictly after a random step t0 of the same episode and at most `horizon` steps later (None: any
     later step, the authors' variant). Reward is recomputed by the sparse success test (|achieved - g| <
     radius); the first relabelled success is terminal and `mask` is 0 after it and outside g's episode.
-    min_goal_dist > 0 draws g only among later steps at least that far from achieved_goal[t0] (the farthest
-    one when none is). Each copy's `her_free` says whether its success came for free: g within the success
-    radius of where the car already was at t0 (a car standing still meets every such goal at once).
+    min_goal_dist > 0 draws g only among later steps at least that far from achieved_goal[t0]; when the window
+    holds none (a car that crawls or stands still), the copy is masked out whole (`her_used` False) rather than
+    given a near goal, so the knob really removes goals nearer than that. Each copy's `her_free` says whether its
+    success came for free: g within the success radius of where the car already was at t0 (a car standing still
+    meets every such goal at once).
 
     seq: arrays over time T with achieved_goal (T, 2), desired_goal (T, 2), reward (T,), is_terminal (T,),
     is_first (T,), mask (T,), heading (T,) and observation keys (goal (T, 2) is rewritten to match)."""
@@ -1030,10 +1034,12 @@ def her_relabel(seq: dict, k: int = 4, horizon: int | None = 5, rng: np.random.G
         last = int(t_idx[same].max())
         hi = last if horizon is None else min(last, t0 + horizon)
         tg = int(rng.integers(t0 + 1, hi + 1)) if hi > t0 else t0
-        if min_goal_dist > 0 and hi > t0:
+        used = True
+        if min_goal_dist > 0:
             far = np.linalg.norm(achieved[t0 + 1:hi + 1] - achieved[t0], axis=-1)
             ok = np.flatnonzero(far >= min_goal_dist)
-            tg = t0 + 1 + (int(rng.choice(ok)) if len(ok) else int(far.argmax()))
+            used = len(ok) > 0
+            tg = t0 + 1 + int(rng.choice(ok)) if used else t0
         g = achieved[tg]
         hit = same & (np.linalg.norm(achieved - g, axis=-1) < success_radius) & ~seq["is_first"].astype(bool)
         t_s = int(np.flatnonzero(hit)[0]) if hit.any() else tg
@@ -1049,10 +1055,11 @@ def her_relabel(seq: dict, k: int = 4, horizon: int | None = 5, rng: np.random.G
         copy["is_terminal"] = terminal
         if "is_last" in seq:
             copy["is_last"] = terminal.copy()
-        copy["mask"] = (np.asarray(seq["mask"]) * (same & (t_idx <= t_s))).astype(np.asarray(seq["mask"]).dtype)
+        copy["mask"] = (np.asarray(seq["mask"]) * (same & (t_idx <= t_s) & used)).astype(np.asarray(seq["mask"]).dtype)
         if "goal" in seq:
             copy["goal"] = goal_obs(g, achieved, np.asarray(seq["heading"]))
-        copy["her_free"] = bool(np.linalg.norm(achieved[t0] - g) < success_radius)
+        copy["her_free"] = bool(used and np.linalg.norm(achieved[t0] - g) < success_radius)
+        copy["her_used"], copy["her_t0"] = used, t0
         out.append(copy)
     return out
 
@@ -1238,10 +1245,11 @@ class Replay:
 
 
 def her_batch(seq: dict, k: int, horizon: int | None, rng, env_cfg: EnvConfig,
-              min_goal_dist: float = 0.0) -> tuple[dict, float]:
+              min_goal_dist: float = 0.0) -> tuple[dict, float, float]:
     """(B, T) batch -> (B * (k + 1), T): every sequence followed by its k relabelled copies. Rewards stay
     in env units, like the replay's (the loss applies train.reward_scale). Also returns the fraction of the
-    copies whose success came for free (her_relabel's `her_free`)."""
+    copies used (not masked out by min_goal_dist) and, of those, the fraction whose success came for free
+    (her_relabel's `her_used` and `her_free`)."""
     rows = []
     for b in range(len(seq["reward"])):
         one = {key: v[b] for key, v in seq.items()}
@@ -1249,8 +1257,10 @@ def her_batch(seq: dict, k: int, horizon: int | None, rng, env_cfg: EnvConfig,
         rows += her_relabel(one, k=k, horizon=horizon, rng=rng, success_radius=env_cfg.success_radius,
                             success_reward=env_cfg.success_reward, collision_penalty=env_cfg.collision_penalty,
                             min_goal_dist=min_goal_dist)
-    free = [r["her_free"] for r in rows if "her_free" in r]
-    return {key: np.stack([np.asarray(r[key]) for r in rows]) for key in seq}, float(np.mean(free)) if free else 0.0
+    copies = [r for r in rows if "her_used" in r]
+    free = [r["her_free"] for r in copies if r["her_used"]]
+    return ({key: np.stack([np.asarray(r[key]) for r in rows]) for key in seq},
+            float(np.mean([r["her_used"] for r in copies])) if copies else 0.0, float(np.mean(free)) if free else 0.0)
 
 
 # =====================================================================================================
@@ -2275,12 +2285,14 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         while st["credit"] >= 1.0:
             seq, starts, weights = replay.sample(base_batch, tr.seq_len)
             if mc.her:
-                seq, free = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env, cfg.her.min_goal_dist)
+                seq, used, free = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env,
+                                            cfg.her.min_goal_dist)
                 weights = np.repeat(weights, k_plus_1)
             logs, seq_loss = agent.update(seq, weights if tr.prioritized else None,
                                           where=f"update {st['updates'] + 1} of {ckpt_path.parent}")
             if mc.her:
-                logs["her/free"] = free  # relabelled successes a car standing still would also get
+                logs["her/used"] = used  # copies not masked out by her.min_goal_dist
+                logs["her/free"] = free  # of those, relabelled successes a car standing still would also get
             replay.update_priorities(starts, seq_loss[::k_plus_1])
             st["credit"] -= 1.0
             st["updates"] += 1

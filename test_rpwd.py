@@ -668,8 +668,8 @@ def test_no_gradient_reaches_the_teacher_and_terms_scale_with_weights():
 def test_her_replay_yields_k_plus_one_sequences_per_draw():
     cfg = smoke_cfg(method="sparse_her")
     seq, _ = _batch(cfg, B=3, T=8)
-    out, free = rpwd.her_batch(seq, k=4, horizon=5, rng=np.random.default_rng(0), env_cfg=cfg.env)
-    assert 0.0 <= free <= 1.0
+    out, used, free = rpwd.her_batch(seq, k=4, horizon=5, rng=np.random.default_rng(0), env_cfg=cfg.env)
+    assert used == 1.0 and 0.0 <= free <= 1.0  # without min_goal_dist every copy is used
     assert out["reward"].shape == (15, 8)
     for i in range(3):
         assert np.array_equal(out["bev"][5 * i], seq["bev"][i]) and np.array_equal(out["reward"][5 * i], seq["reward"][i])
@@ -1475,7 +1475,8 @@ def test_sparse_d_code_is_a_matrix_method_and_trains_on_smoke(smoke_teacher, tmp
 
 def test_her_free_successes_and_the_minimum_goal_distance():
     """A car that stands still for a while: every relabelled goal of the paper's HER lies within the success
-    radius there (free), and min_goal_dist draws goals from where it has driven instead."""
+    radius there (free); min_goal_dist draws goals at least that far from the start step, and a copy whose window
+    holds none is masked out whole instead of being given a near goal."""
     T = 20
     x = np.concatenate([np.zeros(10), np.arange(1, 11) * 1.5])  # 10 steps still, then 1.5 m a step
     seq = {"achieved_goal": np.stack([x, np.zeros(T)], -1), "desired_goal": np.tile([[99.0, 0.0]], (T, 1)),
@@ -1485,10 +1486,15 @@ def test_her_free_successes_and_the_minimum_goal_distance():
     still = [c["her_free"] for c in copies if np.flatnonzero(c["reward"])[0] < 9]
     assert still and all(still)
     far = rpwd.her_relabel(seq, k=200, horizon=5, rng=np.random.default_rng(0), min_goal_dist=3.0)[1:]
-    for c in far:
-        g = c["desired_goal"][0]
-        assert not c["her_free"] or np.linalg.norm(np.diff(seq["achieved_goal"], axis=0), axis=-1).max() < 3.0
-    assert np.mean([c["her_free"] for c in far]) < np.mean([c["her_free"] for c in copies])
+    used = [c for c in far if c["her_used"]]
+    masked = [c for c in far if not c["her_used"]]
+    assert used and masked  # t0 in the still part, 5 steps short of the drive: nothing 3 m away in the window
+    for c in used:
+        assert np.linalg.norm(c["desired_goal"][0] - seq["achieved_goal"][c["her_t0"]]) >= 3.0
+        assert not c["her_free"] and c["mask"].sum() > 0
+    for c in masked:
+        assert c["mask"].sum() == 0 and not c["her_free"]
+    assert not any(c["her_free"] for c in far) and np.mean([c["her_free"] for c in copies]) > 0.5
 
 
 def test_matrix_job_failure_is_one_line_and_stops_the_matrix(tmp_path, monkeypatch):
