@@ -2987,9 +2987,10 @@ def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None
             "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)}
 
 
-# the dreamerv3-torch comparison point (issue: 1.6 s per update there at these sizes, 2 threads, no compile)
-REFERENCE_SIZES = ["train.batch_size=16", "train.seq_len=32", "model.deter=256", "model.stoch=16", "model.classes=16",
-                   "model.cnn_depth=16", "model.units=256", "model.hidden=256", "train.horizon=15"]
+# the dreamerv3-torch comparison point (issue: 1.6 s per update there at these sizes, 2 threads, no compile). The
+# view is named too: the cpu preset's is 32 px, and without it these rows ran at 32 px against the peer's 64
+REFERENCE_SIZES = ["env.bev_size=64", "train.batch_size=16", "train.seq_len=32", "model.deter=256", "model.stoch=16",
+                   "model.classes=16", "model.cnn_depth=16", "model.units=256", "model.hidden=256", "train.horizon=15"]
 
 
 def bench_agent(preset: str = "cpu") -> list[dict]:

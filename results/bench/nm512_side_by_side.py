@@ -25,22 +25,27 @@ def nm512_once(repeats=3):
             try: return float(v)
             except ValueError: return v
         return v
+    sys.path.insert(0, KIT)
+    import rpwd  # the sizes come from rpwd.REFERENCE_SIZES, so both rows run the same ones
+    ref = rpwd.load_config("cpu", "lane", "dense", rpwd.REFERENCE_SIZES)
+    m, tr, px = ref.model, ref.train, ref.env.bev_size
     cfg = num(yaml.safe_load(open(f"{NM}/configs.yaml"))["defaults"])
-    cfg.update(size=[64, 64], dyn_deter=256, dyn_hidden=256, dyn_stoch=16, dyn_discrete=16, units=256,
-               batch_size=16, batch_length=32, imag_horizon=15, device="cpu", compile=False, precision=32, num_actions=10)
-    cfg["encoder"] = {**cfg["encoder"], "cnn_depth": 16}
-    cfg["decoder"] = {**cfg["decoder"], "cnn_depth": 16}
+    cfg.update(size=[px, px], dyn_deter=m.deter, dyn_hidden=m.hidden, dyn_stoch=m.stoch, dyn_discrete=m.classes,
+               units=m.units, batch_size=tr.batch_size, batch_length=tr.seq_len, imag_horizon=tr.horizon, device="cpu",
+               compile=False, precision=32, num_actions=10)
+    cfg["encoder"] = {**cfg["encoder"], "cnn_depth": m.cnn_depth}
+    cfg["decoder"] = {**cfg["decoder"], "cnn_depth": m.cnn_depth}
     cfg["actor"] = {**cfg["actor"], "dist": "onehot", "std": "none"}
     c = types.SimpleNamespace(**cfg)
     import gymnasium as gym
-    obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8),
+    obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (px, px, 3), np.uint8),
                                  "is_first": gym.spaces.Box(0, 1, (1,), np.uint8), "is_terminal": gym.spaces.Box(0, 1, (1,), np.uint8)})
     act_space = gym.spaces.Discrete(10)
     wm = models.WorldModel(obs_space, act_space, 0, c)
     beh = models.ImagBehavior(c, wm)
     rng = np.random.default_rng(0)
-    B, T = 16, 32
-    data = {"image": rng.integers(0, 255, (B, T, 64, 64, 3)).astype(np.uint8),
+    B, T = tr.batch_size, tr.seq_len
+    data = {"image": rng.integers(0, 255, (B, T, px, px, 3)).astype(np.uint8),
             "action": np.eye(10, dtype=np.float32)[rng.integers(0, 10, (B, T))],
             "reward": rng.normal(size=(B, T)).astype(np.float32),
             "is_first": np.zeros((B, T), np.float32), "is_terminal": np.zeros((B, T), np.float32),
@@ -75,7 +80,7 @@ for r in range(int(sys.argv[2]) if len(sys.argv) > 2 else 3):
         out = subprocess.run([sys.executable, __file__, row], capture_output=True, text=True)
         if out.returncode: print(out.stderr[-2000:]); sys.exit(1)
         rounds[name].append(round(json.loads(out.stdout.strip().splitlines()[-1]), 4))
-        print(name, rounds[name][-1], flush=True)
+        print(name, rounds[name][-1], file=sys.stderr, flush=True)  # stdout holds only the JSON
 sys.path.insert(0, KIT); import rpwd
 med = {k: statistics.median(v) for k, v in rounds.items()}
 base = med["NM512/dreamerv3-torch@6ef8646 fp32, reference sizes"]
