@@ -1243,7 +1243,7 @@ def test_bf16_sampling_keeps_the_float32_action_frequencies():
     with torch.no_grad(), agent._autocast():
         probs = agent.actor(rpwd.feat_of(deter[:1], stoch[:1])).exp()[0]
         torch.manual_seed(1)
-        _, acts = agent.imagine(deter, stoch)
+        _, acts, _ = agent.imagine(deter, stoch)
     assert probs.dtype == torch.float32
     freq = torch.bincount(acts.flatten(), minlength=10).double() / acts.numel()
     p = probs.double()
