@@ -1755,18 +1755,21 @@ class Agent(nn.Module):
         return torch.stack(feats), torch.stack(acts), torch.stack(logps)
 
     @torch.no_grad()
-    def imagined_targets(self, feats: torch.Tensor, start_w: torch.Tensor, crit_logits: torch.Tensor | None = None) -> dict:
+    def imagined_targets(self, feats: torch.Tensor, start_w: torch.Tensor, crit_logits: torch.Tensor | None = None,
+                         in_scale: torch.Tensor | None = None) -> dict:
         """Rewards, discounts, values, lambda-returns, weights and the return scale of an imagined rollout,
         all in float32 (the heads' matmuls may run in bf16). In bf16, gamma = 0.997 rounds to 0.99609 (a
         horizon of 256, not 333) and continuation probabilities in (0.996, 1) cannot be represented.
-        crit_logits: the critic's logits on feats (H + 1, N, bins) if already computed."""
+        crit_logits: the critic's logits on feats (H + 1, N, bins) if already computed; in_scale (N,) bool: the
+        starts whose returns set the return scale (default all)."""
         tr = self.cfg.train
         reward = self.twohot.decode(self.wm.reward(feats[1:]))  # (H, N)
         disc = tr.gamma * torch.sigmoid(self.wm.cont(feats[1:]).squeeze(-1).float())  # d_t = gamma * P(cont)
         value = self.twohot.decode(self.critic(feats) if crit_logits is None else crit_logits)  # (H + 1, N)
         ret = lambda_return(reward, disc, value, tr.lam)  # (H, N)
         weight = start_w * torch.cumprod(torch.cat([torch.ones_like(disc[:1]), disc[:-1]]), 0)
-        lo, hi = torch.quantile(ret.flatten(), torch.tensor([0.05, 0.95], device=ret.device))
+        kept = ret if in_scale is None or not in_scale.any() else ret[:, in_scale]
+        lo, hi = torch.quantile(kept.flatten(), torch.tensor([0.05, 0.95], device=ret.device))
         self.retnorm.mul_(tr.retnorm_decay).add_((1 - tr.retnorm_decay) * torch.stack([lo, hi]))
         scale = torch.clamp(self.retnorm[1] - self.retnorm[0], min=1.0)
         return {"reward": reward, "disc": disc, "value": value, "ret": ret, "weight": weight, "scale": scale}
@@ -1782,7 +1785,10 @@ class Agent(nn.Module):
         crit_all = self.critic(feats)  # (H + 1, N, bins) with the critic's gradient
         with torch.no_grad():
             self.__dict__["last_imagined"] = (*start, acts)
-            tg = self.imagined_targets(feats, start_w, crit_all.detach())
+            # the return scale comes from the starts a loss can use: the steps HER's mask drops (after a relabelled
+            # success; a copy min_goal_dist masks out) would set it from returns no loss sees. A plain replay
+            # batch has mask 1 everywhere, so for it nothing changes (terminal starts stay in, as in DreamerV3)
+            tg = self.imagined_targets(feats, start_w, crit_all.detach(), b["mask"].flatten() > 0)
             ret, value, scale = tg["ret"], tg["value"], tg["scale"]
             adv = (ret - value[:-1]) / scale
             slow = self.slow_critic(feats[:-1]).float().softmax(-1)

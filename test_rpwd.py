@@ -1268,6 +1268,29 @@ def test_imagined_discount_stays_float32_under_bf16():
     assert torch.allclose(tg["weight"][-1], torch.full((5,), 0.997 ** 4), rtol=1e-6)
 
 
+def test_return_scale_comes_from_the_starts_a_loss_uses():
+    """Starts a HER mask drops (mask 0) do not set the return scale; with every start kept it is the plain
+    5th-95th percentile of all the imagined returns, as before."""
+    cfg = smoke_cfg()
+    torch.manual_seed(0)
+    agent = rpwd.Agent(cfg)
+    feats = torch.randn(6, 8, agent.wm.feat_dim)
+    with torch.no_grad():
+        logits = agent.critic(feats).clone()
+        logits[:, 4:] = -50.0
+        logits[:, 4:, -1] = 50.0  # the masked starts' values sit at the top bin: returns of ~5e8
+    keep = torch.tensor([True] * 4 + [False] * 4)
+    d = cfg.train.retnorm_decay
+    for in_scale, cols in ((keep, slice(0, 4)), (None, slice(0, 8)), (torch.ones(8, dtype=torch.bool), slice(0, 8))):
+        agent.retnorm.zero_()
+        tg = agent.imagined_targets(feats, torch.ones(8), logits, in_scale)
+        want = torch.quantile(tg["ret"][:, cols].flatten(), torch.tensor([0.05, 0.95]))
+        assert torch.allclose(agent.retnorm, (1 - d) * want, rtol=1e-6), (in_scale, agent.retnorm, want)
+    agent.retnorm.zero_()
+    agent.imagined_targets(feats, torch.ones(8), logits, keep)
+    assert agent.retnorm[1] < 1e4  # the masked starts' huge returns are out of it
+
+
 def test_two_hot_round_trips_in_float32_under_autocast():
     th = rpwd.TwoHot(255)
     x = torch.tensor([-731.3, -2.71, 0.0, 0.37, 12.5, 333.0, 9876.5])
