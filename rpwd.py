@@ -1780,7 +1780,8 @@ class Agent(nn.Module):
         start = (lat["deter"].flatten(0, 1).detach(), lat["stoch"].flatten(0, 1).detach())
         # the actor's and the critic's forward passes each serve both the targets and the loss: one pass of
         # each over the H * N imagined states instead of two (a full update 3.4-3.9% faster at the cpu preset and
-        # 5.6-11% at the reference sizes, paired runs on the 2-core AMD EPYC, fp32; the same losses to float rounding)
+        # 5.6-11% at the reference sizes, paired runs on the 2-core AMD EPYC without bf16 units, fp32; the same
+        # losses to float rounding)
         feats, acts, logp = self.imagine(*start)  # logp (H, N, A) with the actor's gradient
         crit_all = self.critic(feats)  # (H + 1, N, bins) with the critic's gradient
         with torch.no_grad():
