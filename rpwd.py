@@ -208,6 +208,10 @@ class TrainConfig:
     entropy: float = 3e-4
     slow_rate: float = 0.02  # slow critic EMA rate
     slowreg: float = 1.0  # critic regulariser toward the slow critic
+    # weight of the critic's replay loss (DreamerV3's later "repval", 0.3 there; the authors' 2023 agent has none):
+    # the critic also regresses, on the replay's own states, lambda-returns over the replay's real rewards,
+    # bootstrapped with the imagined return from each state. Real rewards reach T steps back per update, not 15
+    repval: float = 0.0
     retnorm_decay: float = 0.99
     eval_every: int = 5_000  # env steps between short evaluations
     eval_episodes: int = 3
@@ -1513,15 +1517,33 @@ def kl_losses(post: torch.Tensor, prior: torch.Tensor, free_nats: float) -> tupl
     return dyn, rep
 
 
-def lambda_return(reward: torch.Tensor, disc: torch.Tensor, value: torch.Tensor, lam: float) -> torch.Tensor:
+def lambda_return(reward: torch.Tensor, disc: torch.Tensor, value: torch.Tensor, lam) -> torch.Tensor:
     """R_t = r_{t+1} + d_{t+1} ((1 - lam) v_{t+1} + lam R_{t+1}),  R_H = v_H.
-    reward, disc: (H, N) for steps 1..H; value: (H + 1, N) for steps 0..H -> returns (H, N) for 0..H-1."""
+    reward, disc: (H, N) for steps 1..H; value: (H + 1, N) for steps 0..H -> returns (H, N) for 0..H-1.
+    lam: a float, or (H, N) per step (0 where the return must stop at v_{t+1}: an episode's last step)."""
     H = reward.shape[0]
     ret, out = value[-1], []
     for t in reversed(range(H)):
-        ret = reward[t] + disc[t] * ((1 - lam) * value[t + 1] + lam * ret)
+        lam_t = lam[t] if torch.is_tensor(lam) else lam
+        ret = reward[t] + disc[t] * ((1 - lam_t) * value[t + 1] + lam_t * ret)
         out.append(ret)
     return torch.stack(out[::-1])
+
+
+def replay_returns(reward: torch.Tensor, is_terminal: torch.Tensor, is_first: torch.Tensor, boot: torch.Tensor,
+                   gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lambda-returns along (B, T) replay sequences (DreamerV3's replay value targets): the real reward
+    r_{t+1} that came on arriving at t+1, bootstrapped with boot (B, T), the imagined return from each state.
+    A sequence may hold the end of one episode and the start of the next: the return from t stops at an
+    episode's last step (terminal: nothing after it; cut by the time limit: its boot). Returns the targets
+    (B, T - 1) for steps 0..T-2 and their weight (B, T - 1): 0 on an episode's last step, whose successor
+    belongs to another episode (a terminal state's value is 0 by definition and is never bootstrapped)."""
+    term = is_terminal.float()
+    last = torch.cat([is_first[:, 1:].float(), torch.zeros_like(term[:, :1])], 1).clamp(max=1)  # t + 1 starts anew
+    last = torch.maximum(last, term)
+    disc = gamma * (1 - term[:, 1:])  # d_{t+1}: no reward after a terminal
+    ret = lambda_return(reward[:, 1:].T, disc.T, boot.T, lam * (1 - last[:, 1:]).T)  # (T - 1, B)
+    return ret.T.contiguous(), 1 - last[:, :-1]
 
 
 def distill_losses(student: dict, teacher: dict, mask: torch.Tensor) -> dict:
@@ -1800,9 +1822,22 @@ class Agent(nn.Module):
         crit_logits = crit_all[:-1]
         crit = self.twohot.loss(crit_logits, ret) - tr.slowreg * (slow * crit_logits.float().log_softmax(-1)).sum(-1)
         critic_loss = (weight * crit).mean()
+        logs = {}
+        if tr.repval:  # the imagination's start states are the replay's posteriors: crit_all[0] is V on replay
+            B, T = b["reward"].shape
+            with torch.no_grad():
+                rep_ret, rep_w = replay_returns(b["reward"] * tr.reward_scale, b["is_terminal"], b["is_first"],
+                                                ret[0].view(B, T), tr.gamma, tr.lam)  # (B, T - 1)
+                rep_w = rep_w * b["mask"][:, :-1]
+            rep_logits = crit_all[0].view(B, T, -1)[:, :-1]
+            rep = (self.twohot.loss(rep_logits, rep_ret)
+                   - tr.slowreg * (slow[0].view(B, T, -1)[:, :-1] * rep_logits.float().log_softmax(-1)).sum(-1))
+            repval = (rep_w * rep).mean()
+            critic_loss = critic_loss + tr.repval * repval
+            logs = {"repval": repval.detach(), "rep_return": rep_ret.mean().detach()}
         return actor_loss, critic_loss, {"actor": actor_loss.detach(), "critic": critic_loss.detach(),
                                          "entropy": ent.mean().detach(), "imag_return": ret.mean().detach(),
-                                         "imag_reward": reward.mean().detach(), "return_scale": scale}
+                                         "imag_reward": reward.mean().detach(), "return_scale": scale, **logs}
 
     def wm_step(self, b: dict, weights: torch.Tensor | None = None, where: str = ""):
         """One optimiser step of the (student) world-model loss. Returns (logs, latents, seq loss, teacher latents)."""
@@ -2514,10 +2549,46 @@ def mean_std(xs) -> dict:
     return {"mean": float(np.mean(xs)), "std": float(np.std(xs))}
 
 
+def void_reason(run_dir: str | Path) -> str | None:
+    """Why an evaluated run says nothing about its method, or None. A sparse-reward run whose training
+    episodes never met the goal (train/success 0 in every logged window) compares an actor that never saw its
+    reward: the budget or the task was wrong for it, so its cell is void, not a finding."""
+    rd = resolve(run_dir)
+    method = json.loads((rd / "eval.json").read_text())["method"]
+    if method not in METHODS or METHODS[method].reward != "sparse" or not (rd / "metrics.jsonl").exists():
+        return None
+    wins = [json.loads(l)["train/success"] for l in (rd / "metrics.jsonl").read_text().splitlines() if '"train/success"' in l]
+    if wins and max(wins) == 0:
+        return f"never met its goal in training (train/success 0 in all {len(wins)} logged windows)"
+    return None
+
+
+def evaluated_runs(runs: str | Path) -> tuple[list[Path], dict[Path, str]]:
+    """Run dirs under runs/<task>/<method>/seed*/ with an eval.json: (the valid ones, {void one: reason})."""
+    valid, void = [], {}
+    for ev in sorted(resolve(runs).glob("*/*/seed*/eval.json")):
+        why = void_reason(ev.parent)
+        if why:
+            void[ev.parent] = why
+        else:
+            valid.append(ev.parent)
+    return valid, void
+
+
+def void_markdown(void: dict[Path, str]) -> str:
+    if not void:
+        return ""
+    out = ["### Void runs (not in the tables, summary or plots; their training time is in the wall clock)\n"]
+    out += [f"- {rd.parts[-3]} / {METHOD_NAMES.get(rd.parts[-2], rd.parts[-2])} / {rd.parts[-1]}: {why}"
+            for rd, why in void.items()]
+    return "\n".join(out) + "\n"
+
+
 def summarize(runs: str | Path) -> dict:
-    """summary[task][method][seen|unseen][metric] = {mean, std} across seeds, with n_seeds per split."""
+    """summary[task][method][seen|unseen][metric] = {mean, std} across seeds, with n_seeds per split. Void
+    runs (void_reason) are left out."""
     summary: dict = {}
-    for path in sorted(resolve(runs).glob("*/*/seed*/eval.json")):
+    for path in (rd / "eval.json" for rd in evaluated_runs(runs)[0]):
         ev = json.loads(path.read_text())
         for sp, block in ev["splits"].items():
             node = summary.setdefault(ev["task"], {}).setdefault(ev["method"], {}).setdefault(SPLIT_NAMES[sp], {})
@@ -2624,7 +2695,7 @@ def plot_report(runs: Path, summary: dict, out: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(6, 3.5))
         for method in summary[task]:
             curves = []
-            for mpath in sorted((runs / task / method).glob("seed*/metrics.jsonl")):
+            for mpath in (rd / "metrics.jsonl" for rd in evaluated_runs(runs)[0] if rd.parts[-3:-1] == (task, method)):
                 rows = [json.loads(l) for l in mpath.read_text().splitlines() if '"eval/success"' in l]
                 curves.append({r["step"]: r["eval/success"] for r in rows})
             steps = sorted(set.intersection(*[set(c) for c in curves])) if curves else []
@@ -2701,16 +2772,18 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
         raise RpwdError(f"no eval.json under {runs}/<task>/<method>/seed*/; run --stage eval first")
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    (out / "tables.md").write_text(markdown_tables(summary) + "\n" + wall_clock_table(*train_wall_clock(runs)))
+    valid, void = evaluated_runs(runs)
+    (out / "tables.md").write_text(markdown_tables(summary) + "\n" + void_markdown(void) + "\n"
+                                   + wall_clock_table(*train_wall_clock(runs)))
     plot_report(runs, summary, out)
     plot_headline(summary, out)
-    if (out / "runs").resolve() != runs:
-        for ev in sorted(runs.glob("*/*/seed*/eval.json")):
-            dst = out / "runs" / ev.parent.relative_to(runs)
+    if (out / "runs").resolve() != runs:  # records: the valid runs under out/runs, the void ones under out/void
+        for rd in valid + list(void):
+            dst = out / ("void" if rd in void else "runs") / rd.relative_to(runs)
             dst.mkdir(parents=True, exist_ok=True)
             for name in RUN_RECORD:
-                if (ev.parent / name).exists():
-                    shutil.copy2(ev.parent / name, dst / name)
+                if (rd / name).exists():
+                    shutil.copy2(rd / name, dst / name)
     return summary
 
 
@@ -3202,6 +3275,7 @@ def main(argv=None) -> int:
             out = args.out or "results"
             report(args.runs, out)
             print(markdown_tables(json.loads((resolve(out) / "summary.json").read_text())))
+            print(void_markdown(evaluated_runs(args.runs)[1]))
             print(f"wrote {resolve(out)}/summary.json, tables.md and plots")
         elif args.stage == "matrix":
             matrix(args.preset, args.seeds, args.tasks, out=args.out or "runs", overrides=args.set, jobs=args.jobs,

@@ -494,6 +494,62 @@ def test_lambda_return_by_hand():
     assert torch.allclose(rpwd.lambda_return(r, d, v, lam=0.0)[0], torch.tensor([1 + 0.5 * 10.0]))
 
 
+def test_replay_returns_by_hand():
+    """Replay lambda-returns at both ends of lambda, across an episode's end by a terminal and by the time limit."""
+    r = torch.tensor([[0.0, 1, 2, 3, 4, 5]])
+    boot = torch.tensor([[10.0, 20, 30, 40, 50, 60]])
+    no = torch.zeros(1, 6, dtype=torch.bool)
+    first = no.clone()
+    first[0, 0] = True  # a replay sequence starts an episode's state at 0
+    ret, w = rpwd.replay_returns(r, no, first, boot, 0.5, 0.0)  # one step: r_{t+1} + gamma boot_{t+1}
+    assert torch.allclose(ret, torch.tensor([[11.0, 17, 23, 29, 35]])) and (w == 1).all()
+    ret, _ = rpwd.replay_returns(r, no, first, boot, 0.5, 1.0)  # the whole sequence, boot only at its end
+    assert torch.allclose(ret, torch.tensor([[5.4375, 8.875, 13.75, 21.5, 35]]))
+    nxt = first.clone()
+    nxt[0, 3] = True  # a new episode starts at step 3
+    term = no.clone()
+    term[0, 2] = True  # the old one ended at 2 in a collision: nothing after it, its last state has no target
+    ret, w = rpwd.replay_returns(r, term, nxt, boot, 0.5, 1.0)
+    assert torch.allclose(w, torch.tensor([[1.0, 1, 0, 1, 1]]))
+    assert torch.allclose(ret[0, [0, 1, 3, 4]], torch.tensor([2.0, 2, 21.5, 35]))  # R1 = r2, R0 = 1 + 0.5 R1
+    ret, w = rpwd.replay_returns(r, no, nxt, boot, 0.5, 1.0)  # ended at 2 by the time limit: its boot stands in
+    assert torch.allclose(w, torch.tensor([[1.0, 1, 0, 1, 1]]))
+    assert torch.allclose(ret[0, [0, 1]], torch.tensor([9.5, 17.0]))  # R1 = r2 + 0.5 boot2 = 17
+
+
+def test_replay_value_loss_is_added_to_the_critic_alone():
+    """train.repval adds its weighted replay loss to the critic's and nothing else: the same actor loss, the
+    critic's loss larger by repval x the logged term, and that term is the critic's two-hot loss on the replay
+    posteriors against replay_returns (plus the slow-critic regulariser)."""
+    out = {}
+    for rv in (0.0, 0.3):
+        cfg = smoke_cfg(train__repval=rv)
+        torch.manual_seed(0)
+        agent = rpwd.Agent(cfg)
+        seq, _ = _batch(cfg)
+        b = agent.to_tensors(seq)
+        with torch.no_grad():
+            lat = agent.observe(b)
+            torch.manual_seed(1)
+            out[rv] = (agent.actor_critic_loss(lat, b), agent, lat, b)
+    (a0, c0, l0), _, _, _ = out[0.0]
+    (a1, c1, l1), agent, lat, b = out[0.3]
+    assert "ac/repval" not in l0 and "repval" not in l0 and "repval" in l1
+    assert torch.allclose(a0, a1) and l1["repval"] > 0
+    assert torch.allclose(c1, c0 + 0.3 * l1["repval"], rtol=1e-5)
+    tr, (B, T) = agent.cfg.train, b["reward"].shape
+    with torch.no_grad():
+        feat = rpwd.feat_of(lat["deter"], lat["stoch"])[:, :-1]
+        torch.manual_seed(1)
+        feats, _, _ = agent.imagine(lat["deter"].flatten(0, 1), lat["stoch"].flatten(0, 1))
+        boot = agent.imagined_targets(feats, torch.ones(B * T))["ret"][0].view(B, T)
+        ret, w = rpwd.replay_returns(b["reward"] * tr.reward_scale, b["is_terminal"], b["is_first"], boot, tr.gamma,
+                                     tr.lam)
+        logits, slow = agent.critic(feat), agent.slow_critic(feat).softmax(-1)
+        want = (w * (agent.twohot.loss(logits, ret) - (slow * logits.log_softmax(-1)).sum(-1))).mean()
+    assert torch.allclose(l1["repval"], want, rtol=1e-4), (l1["repval"], want)
+
+
 def test_kl_with_free_bits_and_balancing():
     rssm = rpwd.RSSM(8, 4, 5, 8, 10, 8, 0.01)
     a = rssm.logits(torch.randn(3, 20))
@@ -736,7 +792,7 @@ def test_overtaken_versus_exceed():
     assert agg["exceed"] == 50.0 and agg["overtaken"] == 25.0
 
 
-def _fake_run(root, task, method, seed, success_seen, success_unseen):
+def _fake_run(root, task, method, seed, success_seen, success_unseen, train_success=(0.0, 25.0)):
     rd = root / task / method / f"seed{seed}"
     rd.mkdir(parents=True)
     block = lambda s: {"aggregate": {"episodes": 4, "success": s, "coll_per_km": s / 10, "lane_inv_per_km": 1.0,
@@ -744,7 +800,8 @@ def _fake_run(root, task, method, seed, success_seen, success_unseen):
     (rd / "eval.json").write_text(json.dumps({"task": task, "method": method, "seed": seed,
                                               "splits": {"train": block(success_seen), "test": block(success_unseen)}}))
     (rd / "metrics.jsonl").write_text("\n".join(json.dumps({"step": s, "wall_s": 6.0 * s * (seed + 1),
-                                                            "eval/success": success_seen * s / 200}) for s in (100, 200)))
+                                                            "eval/success": success_seen * s / 200, "train/success": w})
+                                                for s, w in zip((100, 200), train_success)))
 
 
 def test_report_aggregates_across_seeds(tmp_path):
@@ -755,7 +812,10 @@ def test_report_aggregates_across_seeds(tmp_path):
     (runs / "lane" / "sparse" / "seed0" / "checkpoint.pt").write_bytes(b"big")
     (runs / "lane" / "sparse" / "seed0" / "argv.json").write_text(json.dumps(
         {"machine": {"cpu_model": "Test Xeon", "cpu_bf16_flags": [], "torch_threads": 1}, "precision": {"bf16": False}}))
+    _fake_run(runs, "lane", "sparse_d", 2, 0.0, 0.0, train_success=(0.0, 0.0))  # never met its goal: void
+    _fake_run(runs, "lane", "dense", 0, 0.0, 0.0, train_success=(0.0, 0.0))  # a dense run is never void
     summary = rpwd.report(runs, tmp_path / "results")
+    assert summary["lane"]["dense"]["seen"]["n_seeds"] == 1
     node = summary["lane"]["sparse_d"]
     assert node["seen"]["success"] == {"mean": 90.0, "std": 10.0} and node["unseen"]["success"]["mean"] == 50.0
     assert node["seen"]["n_seeds"] == 2 and summary["lane"]["sparse"]["unseen"]["n_seeds"] == 1
@@ -767,11 +827,16 @@ def test_report_aggregates_across_seeds(tmp_path):
     assert saved["lane"]["sparse_d"]["unseen"]["success"]["std"] == 10.0
     assert (tmp_path / "results" / "runs" / "lane" / "sparse_d" / "seed1" / "eval.json").exists()
     assert not list((tmp_path / "results" / "runs").rglob("checkpoint.pt"))
-    # training wall clock: the last wall_s per run; sparse_d ran 1200 s and 2400 s -> 30 ± 10 min, 3 runs 1.33 h
-    assert "| lane | Sparse + D (ours) | 2 | 30.0 ± 10.0 | 1.00 |" in md and "All 3 runs: 1.33 h" in md
+    # the void run: out of the summary (2 seeds above, not 3), listed with its reason, its record kept apart
+    assert "- lane / Sparse + D (ours) / seed2: never met its goal in training (train/success 0 in all 2" in md
+    assert (tmp_path / "results" / "void" / "lane" / "sparse_d" / "seed2" / "eval.json").exists()
+    assert not (tmp_path / "results" / "runs" / "lane" / "sparse_d" / "seed2").exists()
+    # training wall clock: the last wall_s per run, void ones too (they cost the time); sparse_d ran 1200, 2400
+    # and 3600 s -> 40 ± 16.3 min; with sparse and dense (1200 s each) all 5 runs 2.67 h
+    assert "| lane | Sparse + D (ours) | 3 | 40.0 ± 16.3 | 2.00 |" in md and "All 5 runs: 2.67 h" in md
     # ... and the machines those timings came from, each with its bf16 units and precision
     assert "- Test Xeon, no bf16 units, fp32, 1 torch thread(s): 1 run(s)" in md
-    assert "- unknown machine (no argv.json): 2 run(s)" in md
+    assert "- unknown machine (no argv.json): 4 run(s)" in md
     assert "| lane | Sparse + D (ours) | 2 | 90.00 ± 10.00 | 45.00 ± 5.00 | 50.00 ± 10.00 | 25.00 ± 5.00 |" in md
 
 
