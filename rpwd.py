@@ -186,6 +186,11 @@ class TrainConfig:
     train_ratio: float = 64.0  # replayed steps per env step (paper's meaning): updates = ratio / (B * T)
     replay_capacity: int = 100_000
     prioritized: bool = False
+    # fraction of each batch's sequences drawn among those holding a terminal step. A collision or the goal
+    # is ~0.3-0.7% of the steps: at the cpu preset's 2 625 updates an overtake teacher's world model predicted,
+    # on the very collision steps it trained on, a reward of +9 (seen: -485) and continuation 0.99 (seen: 0),
+    # so imagination never shows a crash (results/measured.md)
+    terminal_frac: float = 0.0
     alpha: float = 0.7  # priority exponent
     beta: float = 0.7  # importance-weight exponent
     horizon: int = 15  # imagination steps
@@ -1191,10 +1196,22 @@ class Replay:
             out.append(k * self.cap + local)
         return np.concatenate(out)
 
-    def sample(self, batch: int, T: int) -> tuple[dict, np.ndarray, np.ndarray]:
+    def _window(self, s: np.ndarray, T: int) -> np.ndarray:
+        """Global slots (len(s), T) of the sequences starting at global slots s, wrapping within a stream."""
+        base, local = (s // self.cap) * self.cap, s % self.cap
+        return base[:, None] + (local[:, None] + np.arange(T)) % self.cap
+
+    def sample(self, batch: int, T: int, terminal_frac: float = 0.0) -> tuple[dict, np.ndarray, np.ndarray]:
+        """(B, T) batch, its start slots and importance weights. terminal_frac: that fraction of the B sequences
+        is drawn uniformly among those that hold an episode's terminal step (a collision, the goal), which
+        uniform replay shows the world model about once in 140 steps; their importance weights are 1."""
         starts = self._valid_starts(T)
         if len(starts) == 0:
             raise RpwdError(f"replay holds {self.size} steps, fewer than one sequence of {T}")
+        n_term = int(round(batch * terminal_frac))
+        ending = starts[self.data["is_terminal"][self._window(starts, T)].any(1)] if n_term else starts[:0]
+        n_term = n_term if len(ending) else 0
+        batch -= n_term
         if self.prioritized:
             p = self.priority[starts] ** self.alpha
             p /= p.sum()
@@ -1205,11 +1222,13 @@ class Replay:
             pick = self.rng.integers(len(starts), size=batch)
             weights = np.ones(batch)
         s = starts[pick]
-        base, local = (s // self.cap) * self.cap, s % self.cap
-        idx = base[:, None] + (local[:, None] + np.arange(T)) % self.cap  # (B, T), wrapping within a stream
+        if n_term:
+            s = np.concatenate([s, ending[self.rng.integers(len(ending), size=n_term)]])
+            weights = np.concatenate([weights, np.ones(n_term)])
+        idx = self._window(s, T)  # (B, T)
         seq = {k: v[idx] for k, v in self.data.items()}
         seq["is_first"][:, 0] = True  # a sequence starts from the learned initial state
-        seq["mask"] = np.ones((batch, T), np.float32)
+        seq["mask"] = np.ones(idx.shape, np.float32)
         return seq, s, weights.astype(np.float32)
 
     def update_priorities(self, starts: np.ndarray, losses: np.ndarray) -> None:
@@ -2118,6 +2137,13 @@ def aggregate(episodes: list[dict]) -> dict:
     for k in ("return", "value_t0", "disc_return", "value_mean", "return_to_go_mean", "reward_pred", "reward_seen"):
         if all(k in e for e in episodes):
             out[k] = float(np.mean([e[k] for e in episodes]))
+    # ... and on the steps that ended an episode (not by the time limit): a world model that has not learnt its
+    # crashes or its goal predicts there the reward of an ordinary step and a continuation near 1
+    ended = [e for e in episodes if "terminal_cont" in e]
+    if ended:
+        out["terminal_steps"] = len(ended)
+        for k in ("terminal_reward_pred", "terminal_reward_seen", "terminal_cont"):
+            out[k] = float(np.mean([e[k] for e in ended]))
     return out
 
 
@@ -2154,9 +2180,12 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
         g, to_go = 0.0, np.zeros(len(r))  # G_t = r[t] + gamma G_{t+1}
         for t in reversed(range(len(r))):
             g = to_go[t] = r[t] + gamma * g
-        return {"infos": c["infos"], "return": float(r.sum()), "value_t0": float(v[0]), "disc_return": float(to_go[0]),
-                "value_mean": float(v.mean()), "return_to_go_mean": float(to_go.mean()),
-                "reward_pred": float(np.mean(c["pred"])), "reward_seen": float(r.mean())}  # pred[t] predicts r[t]
+        out = {"infos": c["infos"], "return": float(r.sum()), "value_t0": float(v[0]), "disc_return": float(to_go[0]),
+               "value_mean": float(v.mean()), "return_to_go_mean": float(to_go.mean()),
+               "reward_pred": float(np.mean(c["pred"])), "reward_seen": float(r.mean())}  # pred[t] predicts r[t]
+        if c.get("terminal"):  # the step that ended it (a collision, the goal): what imagination must foresee
+            out.update(terminal_reward_pred=c["pred"][-1], terminal_reward_seen=float(r[-1]), terminal_cont=c["cont"])
+        return out
 
     for k in range(len(envs)):
         start(k)
@@ -2179,15 +2208,17 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
             c["r"].append(float(r))
             c["infos"].append(info)
             if term or trunc:
-                ends[k] = c
-        if ends:  # the reward head on the last observations too (a sparse reward comes only there)
+                ends[k], c["terminal"] = c, bool(term)
+        if ends:  # the reward and continuation heads on the last observations too (a sparse reward comes only there)
             idx = sorted(ends)
             with torch.random.fork_rng(devices=rng_devices), torch.no_grad():  # leaves the policy's draws as they were
                 _, (d, z, _) = agent.act(stack_obs([ends[k]["obs"] for k in idx]), tuple(x[idx] for x in state),
                                          np.zeros(len(idx), bool), greedy)
                 last = to_env(agent.wm.reward(feat_of(d, z)))
+                last_cont = torch.sigmoid(agent.wm.cont(feat_of(d, z)).squeeze(-1).float()).cpu().numpy()
             for i, k in enumerate(idx):
                 ends[k]["pred"].append(float(last[i]))
+                ends[k]["cont"] = float(last_cont[i])
                 out[ends[k]["job"]] = finish(ends[k])
                 start(k)
     return out
@@ -2334,7 +2365,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
                 obs[k] = None
         st["credit"] += max(0, st["step"] - max(before, tr.prefill)) * tr.train_ratio / per_update
         while st["credit"] >= 1.0:
-            seq, starts, weights = replay.sample(base_batch, tr.seq_len)
+            seq, starts, weights = replay.sample(base_batch, tr.seq_len, tr.terminal_frac)
             if mc.her:
                 seq, used, free = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env,
                                             cfg.her.min_goal_dist)
@@ -3267,7 +3298,10 @@ def main(argv=None) -> int:
                                                                        OVERTAKE_METRICS + ("greedy_success",) if k in agg)
                       + f"; critic V(s0) {agg['value_t0']:.4g} against discounted return {agg['disc_return']:.4g},"
                       f" mean V {agg['value_mean']:.4g} against return-to-go {agg['return_to_go_mean']:.4g}"
-                      f"; reward head {agg['reward_pred']:.4g} against {agg['reward_seen']:.4g} a step")
+                      f"; reward head {agg['reward_pred']:.4g} against {agg['reward_seen']:.4g} a step"
+                      + (f"; on the {agg['terminal_steps']} terminal steps reward head {agg['terminal_reward_pred']:.4g}"
+                         f" against {agg['terminal_reward_seen']:.4g}, continuation {agg['terminal_cont']:.3g} (0 seen)"
+                         if "terminal_steps" in agg else ""))
             if args.video:
                 print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
             print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")

@@ -665,6 +665,29 @@ def test_replay_respects_capacity_priorities_and_seed():
     assert w.max() == 1.0 and np.allclose(w[starts != 7], 1.0) and np.allclose(w[starts == 7], (1 / 100) ** 0.7)
 
 
+def test_replay_draws_terminal_sequences_at_terminal_frac():
+    """terminal_frac of each batch holds an episode's terminal step (here 2 terminals in 400 steps, which plain
+    uniform replay puts in about 4% of its 8-step sequences); 0 draws exactly as before."""
+    def ring(streams=2):
+        r = rpwd.Replay(400, (3, 4, 4), 0, streams=streams)
+        for k in range(streams):
+            for i in range(200):
+                r.add({"reward": float(i), "is_first": i % 100 == 0, "is_terminal": i == 150 + k}, stream=k)
+        return r
+    seq, starts, w = ring().sample(64, 8, terminal_frac=0.25)
+    held = seq["is_terminal"].any(1)
+    assert held[48:].all() and np.allclose(w, 1.0) and seq["bev"].shape == (64, 8, 3, 4, 4)
+    assert held[:48].mean() < 0.2  # the rest is plain uniform replay
+    # every drawn terminal sequence lies within one stream and runs in order (rewards count up by one)
+    assert (np.diff(seq["reward"][48:], axis=1) == 1).all()
+    a, b = ring().sample(64, 8), ring().sample(64, 8, terminal_frac=0.0)
+    assert all(np.array_equal(a[0][k], b[0][k]) for k in a[0])
+    empty = rpwd.Replay(50, (3, 4, 4), 0)
+    for i in range(50):
+        empty.add({"reward": 0.0, "is_first": i == 0})
+    assert empty.sample(8, 4, terminal_frac=0.5)[0]["reward"].shape == (8, 4)  # none yet: plain uniform replay
+
+
 # ----------------------------------------------------------------------------------------------------
 # Tier 1 (student): distillation and HER replay
 # ----------------------------------------------------------------------------------------------------
@@ -1092,7 +1115,11 @@ def test_evaluation_reports_the_models_along_the_episode():
         _, (d, z, _) = agent.act(rpwd.stack_obs([obs]), state, first, greedy=True)
     with torch.no_grad():
         preds.append(float(agent.twohot.decode(agent.wm.reward(rpwd.feat_of(d, z)))[0]) / cfg.train.reward_scale)
+        cont = float(torch.sigmoid(agent.wm.cont(rpwd.feat_of(d, z)))[0])
     assert len(rewards) > 2 and len(preds) == len(rewards)
+    assert term and not trunc  # it ended on a terminal step (the kerb): the heads' calibration there is reported
+    assert ep["terminal_reward_pred"] == pytest.approx(preds[-1], rel=1e-5)
+    assert ep["terminal_reward_seen"] == pytest.approx(rewards[-1], rel=1e-6) and ep["terminal_cont"] == pytest.approx(cont)
     to_go = [sum(0.9 ** k * x for k, x in enumerate(rewards[t:])) for t in range(len(rewards))]
     assert ep["value_mean"] == pytest.approx(np.mean(values), rel=1e-5)
     assert ep["return_to_go_mean"] == pytest.approx(np.mean(to_go), rel=1e-6)
@@ -1100,6 +1127,9 @@ def test_evaluation_reports_the_models_along_the_episode():
     assert ep["reward_seen"] == pytest.approx(np.mean(rewards), rel=1e-6)
     agg = rpwd.aggregate([{**rpwd.episode_metrics(ep["infos"]), **ep}])
     assert agg["reward_pred"] == ep["reward_pred"] and agg["return_to_go_mean"] == ep["return_to_go_mean"]
+    assert agg["terminal_steps"] == 1 and agg["terminal_cont"] == ep["terminal_cont"]
+    cut = {k: v for k, v in ep.items() if not k.startswith("terminal_")}  # an episode the time limit ended
+    assert "terminal_steps" not in rpwd.aggregate([{**rpwd.episode_metrics(ep["infos"]), **cut}])
 
 
 def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
