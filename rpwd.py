@@ -186,13 +186,13 @@ class TrainConfig:
     train_ratio: float = 64.0  # replayed steps per env step (paper's meaning): updates = ratio / (B * T)
     replay_capacity: int = 100_000
     prioritized: bool = False
+    alpha: float = 0.7  # priority exponent
+    beta: float = 0.7  # importance-weight exponent
     # fraction of each batch's sequences drawn among those holding a terminal step. A collision or the goal
     # is ~0.3-0.7% of the steps: at the cpu preset's 2 625 updates an overtake teacher's world model predicted,
     # on the very collision steps it trained on, a reward of +9 (seen: -485) and continuation 0.99 (seen: 0),
     # so imagination never shows a crash (results/measured.md)
     terminal_frac: float = 0.0
-    alpha: float = 0.7  # priority exponent
-    beta: float = 0.7  # importance-weight exponent
     horizon: int = 15  # imagination steps
     gamma: float = 0.997  # 1 - 1/333
     lam: float = 0.95
@@ -1203,8 +1203,8 @@ class Replay:
 
     def sample(self, batch: int, T: int, terminal_frac: float = 0.0) -> tuple[dict, np.ndarray, np.ndarray]:
         """(B, T) batch, its start slots and importance weights. terminal_frac: that fraction of the B sequences
-        is drawn uniformly among those that hold an episode's terminal step (a collision, the goal), which
-        uniform replay shows the world model about once in 140 steps; their importance weights are 1."""
+        is drawn uniformly among those that hold an episode's terminal step (a collision, the goal), under 1% of
+        the steps uniform replay shows the world model; their importance weights are 1."""
         starts = self._valid_starts(T)
         if len(starts) == 0:
             raise RpwdError(f"replay holds {self.size} steps, fewer than one sequence of {T}")
