@@ -1143,7 +1143,12 @@ def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
     summary = rpwd.matrix("smoke", seeds=[0], tasks=["lane"], out=str(tmp_path / "runs"), results=str(tmp_path / "res"),
                           overrides=sets)
     assert [p.stat().st_mtime for p in cks] == mtimes  # nothing retrained
-    assert set(summary["lane"]) == {"dense", "sparse"}
+    # both cells are reported: the teacher in the summary, the 160-step sparse student (it never met its goal)
+    # as void in the tables
+    valid, void = rpwd.evaluated_runs(tmp_path / "runs")
+    assert set(summary["lane"]) == {"dense"} and [rd.parent.name for rd in valid] == ["dense"]
+    assert [rd.parent.name for rd in void] == ["sparse"]
+    assert "- lane / Sparse / seed0: never met its goal" in (tmp_path / "res" / "tables.md").read_text()
 
 
 def _losses(rd):
