@@ -1558,8 +1558,7 @@ def replay_returns(reward: torch.Tensor, is_terminal: torch.Tensor, is_first: to
     (B, T - 1) for steps 0..T-2 and their weight (B, T - 1): 0 on an episode's last step, whose successor
     belongs to another episode (a terminal state's value is 0 by definition and is never bootstrapped)."""
     term = is_terminal.float()
-    last = torch.cat([is_first[:, 1:].float(), torch.zeros_like(term[:, :1])], 1).clamp(max=1)  # t + 1 starts anew
-    last = torch.maximum(last, term)
+    last = torch.maximum(torch.cat([is_first[:, 1:].float(), torch.zeros_like(term[:, :1])], 1), term)  # t + 1 starts anew
     disc = gamma * (1 - term[:, 1:])  # d_{t+1}: no reward after a terminal
     ret = lambda_return(reward[:, 1:].T, disc.T, boot.T, lam * (1 - last[:, 1:]).T)  # (T - 1, B)
     return ret.T.contiguous(), 1 - last[:, :-1]
@@ -1838,9 +1837,10 @@ class Agent(nn.Module):
         ent = -(logp.exp() * logp).sum(-1)
         logp_a = logp.gather(-1, acts.unsqueeze(-1)).squeeze(-1)
         actor_loss = -(weight * (logp_a * adv + tr.entropy * ent)).mean()
-        crit_logits = crit_all[:-1]
-        crit = self.twohot.loss(crit_logits, ret) - tr.slowreg * (slow * crit_logits.float().log_softmax(-1)).sum(-1)
-        critic_loss = (weight * crit).mean()
+        def critic_term(logits, target, slow_probs):  # two-hot loss + regulariser toward the slow critic
+            return self.twohot.loss(logits, target) - tr.slowreg * (slow_probs * logits.float().log_softmax(-1)).sum(-1)
+
+        critic_loss = (weight * critic_term(crit_all[:-1], ret, slow)).mean()
         logs = {}
         if tr.repval:  # the imagination's start states are the replay's posteriors: crit_all[0] is V on replay
             B, T = b["reward"].shape
@@ -1848,9 +1848,7 @@ class Agent(nn.Module):
                 rep_ret, rep_w = replay_returns(b["reward"] * tr.reward_scale, b["is_terminal"], b["is_first"],
                                                 ret[0].view(B, T), tr.gamma, tr.lam)  # (B, T - 1)
                 rep_w = rep_w * b["mask"][:, :-1]
-            rep_logits = crit_all[0].view(B, T, -1)[:, :-1]
-            rep = (self.twohot.loss(rep_logits, rep_ret)
-                   - tr.slowreg * (slow[0].view(B, T, -1)[:, :-1] * rep_logits.float().log_softmax(-1)).sum(-1))
+            rep = critic_term(crit_all[0].view(B, T, -1)[:, :-1], rep_ret, slow[0].view(B, T, -1)[:, :-1])
             repval = (rep_w * rep).mean()
             critic_loss = critic_loss + tr.repval * repval
             logs = {"repval": repval.detach(), "rep_return": rep_ret.mean().detach()}
@@ -2214,8 +2212,9 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
             with torch.random.fork_rng(devices=rng_devices), torch.no_grad():  # leaves the policy's draws as they were
                 _, (d, z, _) = agent.act(stack_obs([ends[k]["obs"] for k in idx]), tuple(x[idx] for x in state),
                                          np.zeros(len(idx), bool), greedy)
-                last = to_env(agent.wm.reward(feat_of(d, z)))
-                last_cont = torch.sigmoid(agent.wm.cont(feat_of(d, z)).squeeze(-1).float()).cpu().numpy()
+                feat = feat_of(d, z)
+                last = to_env(agent.wm.reward(feat))
+                last_cont = torch.sigmoid(agent.wm.cont(feat).squeeze(-1).float()).cpu().numpy()
             for i, k in enumerate(idx):
                 ends[k]["pred"].append(float(last[i]))
                 ends[k]["cont"] = float(last_cont[i])
@@ -2585,7 +2584,7 @@ def void_reason(run_dir: str | Path) -> str | None:
     episodes never met the goal (train/success 0 in every logged window) compares an actor that never saw its
     reward: the budget or the task was wrong for it, so its cell is void, not a finding."""
     rd = resolve(run_dir)
-    method = json.loads((rd / "eval.json").read_text())["method"]
+    method = rd.parent.name  # runs/<task>/<method>/seed<N>
     if method not in METHODS or METHODS[method].reward != "sparse" or not (rd / "metrics.jsonl").exists():
         return None
     wins = [json.loads(l)["train/success"] for l in (rd / "metrics.jsonl").read_text().splitlines() if '"train/success"' in l]
@@ -2615,11 +2614,11 @@ def void_markdown(void: dict[Path, str]) -> str:
     return "\n".join(out) + "\n"
 
 
-def summarize(runs: str | Path) -> dict:
+def summarize(runs: str | Path, valid: list[Path] | None = None) -> dict:
     """summary[task][method][seen|unseen][metric] = {mean, std} across seeds, with n_seeds per split. Void
-    runs (void_reason) are left out."""
+    runs (void_reason) are left out; valid: evaluated_runs(runs)[0] if already made."""
     summary: dict = {}
-    for path in (rd / "eval.json" for rd in evaluated_runs(runs)[0]):
+    for path in (rd / "eval.json" for rd in (evaluated_runs(runs)[0] if valid is None else valid)):
         ev = json.loads(path.read_text())
         for sp, block in ev["splits"].items():
             node = summary.setdefault(ev["task"], {}).setdefault(ev["method"], {}).setdefault(SPLIT_NAMES[sp], {})
@@ -2716,8 +2715,9 @@ def wall_clock_table(wall: dict, machines: dict) -> str:
     return "\n".join(out) + "\n"
 
 
-def plot_report(runs: Path, summary: dict, out: Path) -> list[Path]:
-    """Learning curves (eval success vs env steps, band = std across seeds) and seen/unseen bars."""
+def plot_report(valid: list[Path], summary: dict, out: Path) -> list[Path]:
+    """Learning curves (eval success vs env steps, band = std across seeds) and seen/unseen bars of the valid
+    runs (evaluated_runs)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -2726,7 +2726,7 @@ def plot_report(runs: Path, summary: dict, out: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(6, 3.5))
         for method in summary[task]:
             curves = []
-            for mpath in (rd / "metrics.jsonl" for rd in evaluated_runs(runs)[0] if rd.parts[-3:-1] == (task, method)):
+            for mpath in (rd / "metrics.jsonl" for rd in valid if rd.parts[-3:-1] == (task, method)):
                 rows = [json.loads(l) for l in mpath.read_text().splitlines() if '"eval/success"' in l]
                 curves.append({r["step"]: r["eval/success"] for r in rows})
             steps = sorted(set.intersection(*[set(c) for c in curves])) if curves else []
@@ -2798,15 +2798,16 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
     """summary.json, tables.md and plots in `out`, plus each evaluated run's record under out/runs/, small
     enough to commit."""
     runs, out = resolve(runs), resolve(out)
-    summary = summarize(runs)
+    valid, void = evaluated_runs(runs)
+    summary = summarize(runs, valid)
     if not summary:
-        raise RpwdError(f"no eval.json under {runs}/<task>/<method>/seed*/; run --stage eval first")
+        raise RpwdError(f"every evaluated run under {runs} is void ({len(void)}: never met its goal in training)" if void
+                        else f"no eval.json under {runs}/<task>/<method>/seed*/; run --stage eval first")
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    valid, void = evaluated_runs(runs)
     (out / "tables.md").write_text(markdown_tables(summary) + "\n" + void_markdown(void) + "\n"
                                    + wall_clock_table(*train_wall_clock(runs)))
-    plot_report(runs, summary, out)
+    plot_report(valid, summary, out)
     plot_headline(summary, out)
     if (out / "runs").resolve() != runs:  # records: the valid runs under out/runs, the void ones under out/void
         for rd in valid + list(void):
