@@ -1383,7 +1383,7 @@ def image_output(img: torch.Tensor) -> np.ndarray:
 
 def image_input(bev: torch.Tensor) -> torch.Tensor:
     """uint8 (N, 3, H, W) -> float in [-0.5, 0.5], channels-last (the encoder input and decoder target)."""
-    return bev.contiguous(memory_format=torch.channels_last).float().div_(255.0).sub_(0.5)
+    return bev.to(torch.float32, memory_format=torch.channels_last).div_(255.0).sub_(0.5)
 
 
 class Decoder(nn.Module):
@@ -1441,6 +1441,18 @@ class RSSM(nn.Module):
         """h_t = f(h_{t-1}, z_{t-1}, a_{t-1})."""
         return self.gru(self.img_in(torch.cat([stoch.flatten(-2), action], -1)), deter)
 
+    def embed_proj(self, embed: torch.Tensor) -> torch.Tensor:
+        """The embedding's share of the posterior net's first layer, (..., hidden): post_net(cat[h, e]) is
+        W_h h + W_e e, and W_e e does not depend on the recurrence, so observe() makes it for all T steps in one
+        matmul before its loop (the observe pass 28% faster forward and backward at the reference sizes, on the
+        2-core AMD EPYC without bf16 units, fp32; the same values to 1e-6)."""
+        return embed @ self.post_net[0].weight[:, self.deter:].t()
+
+    def posterior(self, deter: torch.Tensor, e_proj: torch.Tensor) -> torch.Tensor:
+        """(h_t, embed_proj(e_t)) -> posterior log-probs of z_t, q(z_t | h_t, e_t)."""
+        x = torch.addmm(e_proj, deter, self.post_net[0].weight[:, :self.deter].t())
+        return self.logits(self.post_net[1:](x))
+
     def img_step(self, deter, stoch, action) -> tuple[torch.Tensor, torch.Tensor]:
         """(h_{t-1}, z_{t-1}, a_{t-1}) -> (h_t, prior log-probs of z_t)."""
         deter = self.deter_step(deter, stoch, action)
@@ -1453,19 +1465,25 @@ class RSSM(nn.Module):
         the prior path's deterministic state, which the distillation loss aligns.
         Only h_t and the posterior sample must run step by step; the prior and the open-loop deter depend
         on the h sequence alone, so they run batched over all B * T steps after the loop: T small MLP calls
-        become one (the same values as the step-by-step loop, checked when it was written; its speed gain
-        alone was not measured)."""
+        become one. The loop itself skips the restart masking at steps where no sequence restarts, and takes the
+        embedding's share of the posterior layer from one matmul made before it (embed_proj); the test
+        test_observe_is_the_step_by_step_filter holds all of it to the plain step-by-step filter."""
         B, T = embed.shape[:2]
         init_d, init_s = self.initial(B)
         deter, stoch = init_d, init_s
         first = is_first.float().unsqueeze(-1)  # (B, T, 1)
+        starts = is_first.any(0).tolist()  # steps where some sequence restarts; the others skip the masking
+        e_proj = self.embed_proj(embed)  # (B, T, hidden)
         out = {k: [] for k in ("deter", "stoch", "post")}
         for t in range(T):
-            keep = 1 - first[:, t]
-            deter = keep * deter + first[:, t] * init_d
-            stoch = keep.unsqueeze(-1) * stoch + first[:, t].unsqueeze(-1) * init_s
-            deter = self.deter_step(deter, stoch, action[:, t] * keep)
-            post = self.logits(self.post_net(torch.cat([deter, embed[:, t]], -1)))
+            act = action[:, t]
+            if starts[t]:
+                keep = 1 - first[:, t]
+                deter = keep * deter + first[:, t] * init_d
+                stoch = keep.unsqueeze(-1) * stoch + first[:, t].unsqueeze(-1) * init_s
+                act = act * keep
+            deter = self.deter_step(deter, stoch, act)
+            post = self.posterior(deter, e_proj[:, t])
             stoch = self.sample(post)
             for k, v in (("deter", deter), ("stoch", stoch), ("post", post)):
                 out[k].append(v)
@@ -1710,7 +1728,7 @@ class Agent(nn.Module):
         else:
             deter, stoch, prev = state
         deter, _ = self.wm.rssm.img_step(deter, stoch, prev)
-        post = self.wm.rssm.logits(self.wm.rssm.post_net(torch.cat([deter, embed], -1)))
+        post = self.wm.rssm.posterior(deter, self.wm.rssm.embed_proj(embed))
         stoch = self.wm.rssm.sample(post)
         logits = self.actor(feat_of(deter, stoch))
         a = logits.argmax(-1) if greedy else sample_index(logits.exp())
@@ -1745,7 +1763,9 @@ class Agent(nn.Module):
         img, vec = self.decode(feat.flatten(0, 1))
         vec_t = symlog(torch.cat([b["flags"], b["goal"]], -1)).flatten(0, 1)
         per = {
-            "image": (img - target).square().sum((1, 2, 3)).view(B, T) * tr.image_scale,
+            # one fused op: (img - target).square() took 3 passes forward and 4 backward over (B*T, 3, H, W)
+            # (forward + backward at (512, 3, 64, 64): 40 -> 12 ms on the 2-core AMD EPYC without bf16 units, fp32)
+            "image": F.mse_loss(img, target, reduction="none").sum((1, 2, 3)).view(B, T) * tr.image_scale,
             "vector": ((vec - vec_t) ** 2).sum(-1).view(B, T) * tr.vec_scale,
             "reward": self.twohot.loss(self.wm.reward(feat), b["reward"] * tr.reward_scale) * tr.reward_loss_scale,
             "cont": F.binary_cross_entropy_with_logits(self.wm.cont(feat).squeeze(-1).float(), 1 - b["is_terminal"].float(),

@@ -1415,6 +1415,36 @@ def test_initial_stochastic_state_is_the_one_hot_prior_mode():
     assert not stoch.requires_grad
 
 
+
+def test_observe_is_the_step_by_step_filter():
+    """observe() makes the embedding's share of the posterior layer before its loop and skips the restart
+    masking at steps where no sequence restarts; both must leave the filter's values as the plain loop's:
+    post_net(cat[h_t, e_t]) and the masking at every step, on the same uniforms."""
+    cfg = smoke_cfg()
+    torch.manual_seed(0)
+    rssm = rpwd.Agent(cfg).wm.rssm
+    B, T = 3, 6
+    embed = torch.randn(B, T, rssm.post_net[0].in_features - rssm.deter)
+    action = torch.nn.functional.one_hot(torch.randint(0, 10, (B, T)), 10).float()
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[:, 0] = True
+    is_first[1, 3] = True  # one sequence restarts mid-batch; steps 1, 2, 4, 5 hold no restart
+    torch.manual_seed(1)
+    got = rssm.observe(embed, action, is_first)
+    torch.manual_seed(1)
+    init_d, init_s = rssm.initial(B)
+    deter, stoch, post = init_d, init_s, []
+    for t in range(T):
+        f = is_first[:, t].float().unsqueeze(-1)
+        deter = (1 - f) * deter + f * init_d
+        stoch = (1 - f).unsqueeze(-1) * stoch + f.unsqueeze(-1) * init_s
+        deter = rssm.deter_step(deter, stoch, action[:, t] * (1 - f))
+        post.append(rssm.logits(rssm.post_net(torch.cat([deter, embed[:, t]], -1))))
+        stoch = rssm.sample(post[-1])
+    assert torch.allclose(got["post"], torch.stack(post, 1), atol=1e-5)
+    assert torch.allclose(got["deter"][:, -1], deter, atol=1e-5)
+    assert torch.allclose(got["stoch"][:, -1], stoch, atol=1e-5)  # the same one-hot samples
+
 # ----------------------------------------------------------------------------------------------------
 # Precision auto-detection, batched collection, time-based checkpoints
 # ----------------------------------------------------------------------------------------------------
