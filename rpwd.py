@@ -929,13 +929,18 @@ class DrivingEnv(gym.Env):
                   overtaken_new=overtaken_new)
         # termination (paper Sec. term-criteria)
         near_goal = np.linalg.norm(self.ego.position - self.goal_xy) < cfg.success_radius
-        success = near_goal and not collision and (route.lead is None or self.overtaken
-                                                   or not cfg.ot_success_needs_overtake)
+        in_band = route.lead is None or -cfg.ot_band_right <= y <= cfg.lane_width + cfg.ot_band_left
+        # overtake: the goal region is the goal line across the band, in either lane (the authors' sparse env pays
+        # the ego past the line or within 2 m of the goal; the spec: "crossing the terminal line"); lane: 2 m of the
+        # goal, which a car still inside its 4 m lane is when it crosses the line
+        reached = near_goal or (route.lead is not None and s >= route.s_goal and in_band)
+        success = reached and not collision and (route.lead is None or self.overtaken
+                                                 or not cfg.ot_success_needs_overtake)
         self.stalled_s = self.stalled_s + self.dt if st["speed"] < cfg.stall_kmh / 3.6 else 0.0
         st["stalled_s"] = self.stalled_s
         reason = ("success" if success else "collision" if collision
                   else "stall" if self.stalled_s > cfg.stall_seconds
-                  else "off_band" if route.lead is not None and not (-cfg.ot_band_right <= y <= cfg.lane_width + cfg.ot_band_left)
+                  else "off_band" if not in_band
                   else "past_goal" if s > route.s_goal + cfg.success_radius
                   else "")
         st.update(success=success, off_band=reason == "off_band")

@@ -1268,6 +1268,25 @@ def test_overtake_success_without_and_with_the_overtake():
         assert len(follow["infos"]) < env.cfg.max_steps  # following still fits in the time limit
 
 
+def test_overtake_goal_line_counts_in_either_lane():
+    """The authors' sparse overtake env pays the ego past the goal line, in either lane of the band: a driver that
+    passes and stays in the passing lane (4 m from the goal, outside its 2 m) meets the goal at the line; leaving
+    the band does not."""
+    env = rpwd.make_env("overtake", "train", "sparse")
+    stay = rpwd.run_episode(env, rpwd.overtake_drivers()["pass_and_stay"], route=0, seed=0)
+    last = stay["infos"][-1]
+    assert stay["success"] and stay["return"] == 1.0 and last["exceed"] and not last["overtaken"]
+    assert abs(last["spawn_offset"] - env.cfg.lane_width) < 1.0  # it is in the passing lane at the line
+    assert env.routes[0].s_goal <= env.s < env.routes[0].s_goal + 1.0  # it ends at the line, not 2 m past it
+    strict = rpwd.make_env("overtake", "train", "sparse", ot_success_needs_overtake=True)
+    stay = rpwd.run_episode(strict, rpwd.overtake_drivers()["pass_and_stay"], route=0, seed=0)
+    assert not stay["success"] and stay["termination"] == "past_goal"
+    # beyond the band's left edge (2 m left of the passing lane) the line is not the goal
+    wide = rpwd.run_episode(env, lambda o, i: rpwd.scripted_lane_action(i, offset=i["spawn_offset"] - 7.0),
+                            route=0, seed=0)
+    assert not wide["success"] and wide["termination"] == "off_band"
+
+
 def test_stricter_overtake_success_knob():
     env = rpwd.make_env("overtake", "train", "sparse", ot_success_needs_overtake=True)
     follow = rpwd.run_episode(env, lambda o, i: rpwd.scripted_follow_action(i), route=0, seed=0)
