@@ -109,7 +109,7 @@ class EnvConfig:
     spawn_jitter: float = 0.3  # m lateral and 0.05 * this rad heading noise at spawn (seeded)
     stall_kmh: float = 1.0
     stall_seconds: float = 10.0
-    success_radius: float = 2.0
+    success_radius: float = 2.0  # m of the goal; on overtake the goal line across the band counts too
     # Sparse reward (paper: 1 and 0; authors' code: 200 and -150 for lane following)
     success_reward: float = 1.0
     collision_penalty: float = 0.0
@@ -150,7 +150,8 @@ class EnvConfig:
     ot_overtake: float = 200.0
     ot_overtake_ahead: float = 8.0  # m ahead of the lead ...
     ot_overtake_centre: float = 0.68  # ... and this close to the spawn lane centre
-    # success is reaching the goal (paper's metric, authors' sparse reward); True also demands the overtake
+    # success is reaching the goal line, in either lane (paper's metric, authors' sparse reward); True also demands
+    # the overtake
     ot_success_needs_overtake: bool = False
     ot_band_right: float = 2.0  # leaving [-right, lane_width + left] around the spawn lane ends it
     ot_band_left: float = 2.0

@@ -1434,7 +1434,6 @@ def test_initial_stochastic_state_is_the_one_hot_prior_mode():
     assert not stoch.requires_grad
 
 
-
 def test_observe_is_the_step_by_step_filter():
     """observe() makes the embedding's share of the posterior layer before its loop and skips the restart
     masking at steps where no sequence restarts; both must leave the filter's values as the plain loop's:
