@@ -145,7 +145,11 @@ class EnvConfig:
     # metre, not per second, so without this term following earns about as much as the full manoeuvre
     ot_time: float = 10.0
     ot_return: float = 2.0  # the pull's c past the window: the pull back into the spawn lane after the pass
-    ot_goal: float = 0.0  # at the goal, which lies in the spawn lane (authors' code: +200 "destination reached")
+    # at the goal line with the overtake complete: the goal lies in the spawn lane (authors' code: +200 "destination
+    # reached"). Crossing the line in the passing lane is a success (the paper's metric) but earns no bonus, so a
+    # teacher that stays out has a reason to come back; a terminal reward, which train.terminal_frac lets the
+    # reward head learn, where the one-step ot_overtake bonus was never learnt (results/measured.md)
+    ot_goal: float = 0.0
     ot_exceed: float = 200.0
     ot_overtake: float = 200.0
     ot_overtake_ahead: float = 8.0  # m ahead of the lead ...
@@ -158,6 +162,12 @@ class EnvConfig:
     # -c on leaving the band: both its edges are road edges (centre over the kerb), which the lane task counts as
     # a collision; at 0 leaving the road ended the episode for free, and the teachers drifted off it
     ot_off_band: float = 500.0
+    # -c * (1 - ttc / ot_ttc_seconds) per step while closing on the lead's rear in its lane with a time-to-
+    # collision ttc below ot_ttc_seconds (the paper names time-to-collision among the privileged dense terms). The
+    # crash itself is one terminal step in ~300, which the world model does not foresee (results/measured.md); the
+    # approach is ~30 steps of it, each a reward the reward head learns like any other
+    ot_ttc: float = 0.0
+    ot_ttc_seconds: float = 3.0
     # Lead vehicle (authors' code: steer 0.04 flipping at +-0.2 m, triggered within 20 m)
     lead_swing_steer: float = 0.04  # rad of heading offset while swinging
     lead_swing_amplitude: float = 0.2
@@ -380,7 +390,9 @@ def parse_sets(pairs: list[str] | None) -> dict:
 def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
                 overrides: dict | list | None = None) -> Config:
     """Merge configs.yaml blocks defaults -> preset -> task -> the preset's own block for that task
-    (presets.<preset>.tasks.<task>: a budget that belongs to one preset and one task) -> method, then overrides."""
+    (presets.<preset>.tasks.<task>: a budget that belongs to one preset and one task) -> method -> that block's
+    own block for the method (presets.<preset>.tasks.<task>.methods.<method>: e.g. the overtake teacher's levers,
+    which hurt students), then overrides."""
     blocks = read_blocks()
     check_choice("preset", preset, blocks.get("presets", {}))
     check_choice("task", task, TASKS)
@@ -389,11 +401,16 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     preset_tasks = preset_block.pop("tasks", None) or {}
     for name in preset_tasks:
         check_choice(f"presets.{preset}.tasks", name, TASKS)
+    task_block = dict(preset_tasks.get(task) or {})
+    task_methods = task_block.pop("methods", None) or {}
+    for name in task_methods:
+        check_choice(f"presets.{preset}.tasks.{task}.methods", name, blocks["methods"])
     data = merge(blocks.get("defaults", {}), preset_block)
     data = merge(data, (blocks.get("tasks") or {}).get(task) or {})
-    data = merge(data, preset_tasks.get(task) or {})
+    data = merge(data, task_block)
     data = merge(data, {"method_cfg": dataclasses.asdict(METHODS[method])} if method in METHODS else {})
     data = merge(data, blocks["methods"][method] or {})
+    data = merge(data, task_methods.get(method) or {})
     data = merge(data, {"preset": preset, "task": task, "method": method})
     data = merge(data, parse_sets(overrides) if isinstance(overrides, list) else (overrides or {}))
     cfg = build_dataclass(Config, data)
@@ -770,12 +787,13 @@ def overtake_dense_terms(st: dict, cfg: EnvConfig) -> dict:
         **low_speed_terms(st["speed"], st["stalled_s"], cfg),
         "collision": -cfg.ot_collision * st["collision"],
         "off_band": -cfg.ot_off_band * st["off_band"],
+        "ttc": -cfg.ot_ttc * max(0.0, 1.0 - st["ttc"] / cfg.ot_ttc_seconds),
         "lane_discipline": stay,
         "lane_centre": centre,
         "time": -cfg.ot_time,
         "exceed": cfg.ot_exceed * st["exceed_new"],
         "overtake": cfg.ot_overtake * st["overtaken_new"],
-        "goal": cfg.ot_goal * st["success"],
+        "goal": cfg.ot_goal * (st["success"] and st["overtaken"]),
     }
 
 
@@ -971,7 +989,12 @@ class DrivingEnv(gym.Env):
         if self.route.lead is not None:
             st["spawn_offset"] = d
             st["lateral_offset"] = d - cfg.lane_width if d > cfg.lane_width / 2 else d  # nearest lane centre
-            st["lead_gap"] = self._lead_gap()
+            st["lead_gap"] = gap = self._lead_gap()
+            # time to bumper contact behind the lead, if the two overlap side to side (centres within a car
+            # width) and the ego closes on it
+            closing = v_par - self.route.lead["speed"]
+            behind = gap > 0 and abs(d - self.lead_d) < Vehicle.WIDTH and closing > 0
+            st["ttc"] = max(gap - Vehicle.LENGTH, 0.0) / closing if behind else math.inf
         return st
 
     def _obs(self, st: dict) -> dict:

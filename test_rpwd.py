@@ -3,6 +3,7 @@
 Run: python -m pytest -q test_rpwd.py
 """
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -29,7 +30,8 @@ def step_state(**kw):
     """A neutral step of privileged quantities: on the centre line at cruise speed, nothing happening."""
     st = dict(lateral_offset=0.0, heading_error=0.0, speed=CFG.cruise_kmh / 3.6, v_par=CFG.cruise_kmh / 3.6,
               v_perp=0.0, ds=0.5, collision=False, lane_invasion=False, stalled_s=0.0, success=False,
-              spawn_offset=0.0, lead_gap=30.0, overtaken=False, exceed_new=False, overtaken_new=False, off_band=False)
+              spawn_offset=0.0, lead_gap=30.0, overtaken=False, exceed_new=False, overtaken_new=False, off_band=False,
+              ttc=math.inf)
     st.update(kw)
     return st
 
@@ -96,7 +98,13 @@ def test_overtake_dense_signs():
     h = lambda **kw: rpwd.overtake_dense_terms(step_state(**kw), ret)
     assert h(lead_gap=-20.0, spawn_offset=3.0)["lane_centre"] == -18.0 and h(lead_gap=30.0, spawn_offset=1.0)["lane_centre"] == -2.0
     assert h(lead_gap=3.0, spawn_offset=3.0)["lane_centre"] == -2.0  # in the window: ot_centre, to the passing lane
-    assert h(success=True)["goal"] == 200.0 and h()["goal"] == 0 and f(success=True)["goal"] == CFG.ot_goal
+    assert h(success=True, overtaken=True)["goal"] == 200.0 and h()["goal"] == 0
+    assert h(success=True)["goal"] == 0  # the goal line crossed in the passing lane: a success, no bonus
+    assert f(success=True, overtaken=True)["goal"] == CFG.ot_goal
+    # time-to-collision: off by default; on, it ramps from 0 at ot_ttc_seconds to -c at contact
+    assert f(ttc=0.0)["ttc"] == 0
+    t = lambda **kw: rpwd.overtake_dense_terms(step_state(**kw), rpwd.EnvConfig(ot_ttc=20.0, ot_ttc_seconds=3.0))
+    assert t()["ttc"] == 0 == t(ttc=3.0)["ttc"] and t(ttc=1.5)["ttc"] == -10.0 and t(ttc=0.0)["ttc"] == -20.0
     # the former defaults: no discipline in the window, the pull only past it, leaving the road free
     old = rpwd.EnvConfig(ot_pass_lane=False, ot_off_band=0.0)
     g = lambda **kw: rpwd.overtake_dense_terms(step_state(**kw), old)
@@ -394,6 +402,21 @@ def test_overtake_collision_and_lane_departure():
     last = ep["infos"][-1]
     assert ep["termination"] == "collision" and abs(last["lateral_offset"]) > 2.0
     assert any(i["lane_invasion"] for i in ep["infos"])
+
+
+def test_time_to_collision_warns_of_the_crash_ahead():
+    """A car that keeps its lane behind the lead is charged for closing on it before it hits it; the scripted
+    overtake, which pulls out in time, under half as much; nothing without the knob."""
+    env = rpwd.make_env("overtake", "train", ot_ttc=20.0)
+    ep = rpwd.run_episode(env, lambda o, i: rpwd.scripted_lane_action(i), seed=0)
+    ttc = np.array([i["reward_terms"]["ttc"] for i in ep["infos"][1:]])
+    assert ep["termination"] == "collision" and ttc[-1] < -15.0  # at contact: nearly the full -c
+    warned = np.flatnonzero(ttc < 0)
+    assert len(ep["infos"]) - 1 - warned[0] >= 10 and np.all(np.diff(ttc[warned[0]:]) <= 1e-9)  # >= 1 s ahead
+    ep = rpwd.run_episode(env, lambda o, i: rpwd.scripted_action("overtake", i), seed=0)
+    assert ep["infos"][-1]["success"] and sum(i["reward_terms"]["ttc"] for i in ep["infos"][1:]) > ttc.sum() / 2
+    assert all(i["reward_terms"]["ttc"] == 0 for i in rpwd.run_episode(
+        rpwd.make_env("overtake", "train"), lambda o, i: rpwd.scripted_lane_action(i), seed=0)["infos"][1:])
 
 
 def test_bad_env_input_names_the_choices():
@@ -760,8 +783,8 @@ def test_her_replay_yields_k_plus_one_sequences_per_draw():
 
 
 def test_a_preset_can_hold_a_block_for_one_task(monkeypatch):
-    """presets.<p>.tasks.<t> merges after the task block, for that preset and task only; a task name it does
-    not know fails in one line."""
+    """presets.<p>.tasks.<t> merges after the task block, for that preset and task only, and its methods.<m>
+    after the method block, for that method only; a task or method name they do not know fails in one line."""
     blocks = rpwd.read_blocks()
     fake = {**blocks, "presets": {**blocks["presets"], "cpu": {**blocks["presets"]["cpu"],
                                                               "tasks": {"overtake": {"train": {"env_steps": 1234}}}}}}
@@ -772,6 +795,17 @@ def test_a_preset_can_hold_a_block_for_one_task(monkeypatch):
     fake["presets"]["cpu"]["tasks"] = {"overtak": {}}
     with pytest.raises(rpwd.RpwdError, match="unknown presets.cpu.tasks 'overtak'"):
         rpwd.load_config("cpu", "lane")
+    # ... and that block a block for one method, merged after the method's own block
+    fake["presets"]["cpu"]["tasks"] = {"overtake": {"train": {"env_steps": 1234},
+                                                    "methods": {"dense": {"train": {"terminal_frac": 0.5}}}}}
+    teacher, student = rpwd.load_config("cpu", "overtake", "dense"), rpwd.load_config("cpu", "overtake", "sparse_d")
+    assert teacher.train.terminal_frac == 0.5 and teacher.train.reward_scale == 100.0  # with the methods block's
+    assert student.train.terminal_frac == 0.0 and student.train.env_steps == teacher.train.env_steps == 1234
+    assert rpwd.load_config("cpu", "lane", "dense").train.terminal_frac == 0.0
+    assert rpwd.load_config("cpu", "overtake", "dense", overrides=["train.terminal_frac=0.1"]).train.terminal_frac == 0.1
+    fake["presets"]["cpu"]["tasks"] = {"overtake": {"methods": {"dens": {}}}}
+    with pytest.raises(rpwd.RpwdError, match="unknown presets.cpu.tasks.overtake.methods 'dens'"):
+        rpwd.load_config("cpu", "overtake")
 
 
 def test_method_table_is_complete_and_matches_configs():
