@@ -32,7 +32,17 @@ presets:
     tasks:
       # the overtake teachers that passed the lead began at 10 000-30 000 env steps, and the one that passed most
       # (seed 1) passed in 92-100% from 25 000 on (results/variants/README.md)
-      overtake: {train: {env_steps: 30000}}
+      overtake:
+        train: {env_steps: 30000}
+        methods:
+          # the teacher only. Its world model did not foresee a crash (reward head +9 where -485 came), and the
+          # three teachers without these rammed the lead; with them, seeds 0 and 1 pass it without a crash and
+          # seed 2 still rams (results/measured.md). A quarter of each batch holds a terminal step, the reward and
+          # continuation losses x10, and a time-to-collision term in the dense reward (the approach, not only
+          # the crash). The same levers made a lane teacher and two overtake students worse, so only here
+          dense:
+            env: {ot_ttc: 20.0}
+            train: {terminal_frac: 0.25, reward_loss_scale: 10.0, cont_scale: 10.0}
   # the paper's Tables wm-arch and ac-train, for a GPU
   paper:
     env: {bev_size: 128}

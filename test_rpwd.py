@@ -808,6 +808,15 @@ def test_a_preset_can_hold_a_block_for_one_task(monkeypatch):
         rpwd.load_config("cpu", "overtake")
 
 
+def test_the_overtake_teachers_levers_stay_with_the_teacher():
+    """configs.yaml: the cpu overtake teacher has the terminal-step levers and the time-to-collision term; its
+    students and the lane teacher have neither."""
+    teacher = rpwd.load_config("cpu", "overtake", "dense")
+    assert (teacher.train.terminal_frac, teacher.train.reward_loss_scale, teacher.env.ot_ttc) == (0.25, 10.0, 20.0)
+    for cfg in [rpwd.load_config("cpu", "overtake", m) for m in rpwd.STUDENT_METHODS] + [rpwd.load_config("cpu", "lane")]:
+        assert (cfg.train.terminal_frac, cfg.train.reward_loss_scale, cfg.train.cont_scale, cfg.env.ot_ttc) == (0, 1, 1, 0)
+
+
 def test_method_table_is_complete_and_matches_configs():
     blocks = rpwd.read_blocks()
     assert set(blocks["methods"]) == set(rpwd.METHODS)
