@@ -146,9 +146,9 @@ class EnvConfig:
     ot_time: float = 10.0
     ot_return: float = 2.0  # the pull's c past the window: the pull back into the spawn lane after the pass
     # at the goal line with the overtake complete: the goal lies in the spawn lane (authors' code: +200 "destination
-    # reached"). Crossing the line in the passing lane is a success (the paper's metric) but earns no bonus, so a
-    # teacher that stays out has a reason to come back; a terminal reward, which train.terminal_frac lets the
-    # reward head learn, where the one-step ot_overtake bonus was never learnt (results/measured.md)
+    # reached"). Crossing the line in the passing lane is a success (the paper's metric) but earns no bonus: a
+    # terminal reason to come back, which train.terminal_frac lets the reward head learn where the one-step
+    # ot_overtake bonus was never learnt. At 500 it brought no return in three teachers (results/variants)
     ot_goal: float = 0.0
     ot_exceed: float = 200.0
     ot_overtake: float = 200.0
