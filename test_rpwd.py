@@ -799,7 +799,7 @@ def test_a_preset_can_hold_a_block_for_one_task(monkeypatch):
     fake["presets"]["cpu"]["tasks"] = {"overtake": {"train": {"env_steps": 1234},
                                                     "methods": {"dense": {"train": {"terminal_frac": 0.5}}}}}
     teacher, student = rpwd.load_config("cpu", "overtake", "dense"), rpwd.load_config("cpu", "overtake", "sparse_d")
-    assert teacher.train.terminal_frac == 0.5 and teacher.train.reward_scale == 100.0  # with the methods block's
+    assert teacher.train.terminal_frac == 0.5 and teacher.train.reward_scale == 100.0  # the method block (reward_scale) still applies
     assert student.train.terminal_frac == 0.0 and student.train.env_steps == teacher.train.env_steps == 1234
     assert rpwd.load_config("cpu", "lane", "dense").train.terminal_frac == 0.0
     assert rpwd.load_config("cpu", "overtake", "dense", overrides=["train.terminal_frac=0.1"]).train.terminal_frac == 0.1
