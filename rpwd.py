@@ -827,6 +827,15 @@ class Ego(Vehicle):
         pass
 
 
+def success_rule(task: str, cfg: EnvConfig) -> str:
+    """The success test DrivingEnv.step applies, in words, so an eval.json says which rule made its numbers
+    (overtake success changed from 2 m of the goal to the goal line on 2026-12-18)."""
+    if task == "lane":
+        return f"within {cfg.success_radius:g} m of the route end, no collision"
+    rule = f"the goal line across the band in either lane, or {cfg.success_radius:g} m of the goal, no collision"
+    return rule + (", the overtake complete" if cfg.ot_success_needs_overtake else "")
+
+
 class DrivingEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
@@ -2520,7 +2529,8 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
     agent, cfg, ck = load_agent(rd)
     torch.manual_seed(seed)
     result = {"run": str(rd), "task": cfg.task, "method": cfg.method, "seed": cfg.seed, "env_steps": ck["state"]["step"],
-              "finished": ck["state"]["finished"], "eval_seed": seed, "per_route": per_route, "splits": {}}
+              "finished": ck["state"]["finished"], "eval_seed": seed, "per_route": per_route,
+              "success_rule": success_rule(cfg.task, cfg.env), "splits": {}}
     for sp in (SPLITS if split == "both" else (split,)):
         n = episodes if episodes is not None else per_route * len(make_routes(cfg.task, sp, cfg.env.lane_width))
         eps = policy_episodes(agent, cfg, sp, n, seed=seed, greedy=False)

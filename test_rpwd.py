@@ -1099,6 +1099,7 @@ def test_eval_stage_and_video(smoke_teacher):
     assert r.returncode == 0, r.stderr[-2000:]
     ev = json.loads((rd / "eval.json").read_text())
     assert set(ev["splits"]) == {"train", "test"}
+    assert ev["success_rule"] == "within 2 m of the route end, no collision"  # which rule made the numbers
     for block in ev["splits"].values():
         assert {"success", "coll_per_km", "lane_inv_per_km", "off_centre"} <= set(block["aggregate"])
         assert block["routes"]
@@ -1336,6 +1337,9 @@ def test_stricter_overtake_success_knob():
     assert not follow["success"] and follow["termination"] == "past_goal" and follow["return"] == 0.0
     full = rpwd.run_episode(env, lambda o, i: rpwd.scripted_overtake_action(i), route=0, seed=0)
     assert full["success"] and full["return"] == 1.0
+    # eval.json names the rule its numbers were made under
+    assert rpwd.success_rule("overtake", env.cfg).endswith(", the overtake complete")
+    assert "overtake" not in rpwd.success_rule("overtake", rpwd.make_env("overtake", "train", "sparse").cfg)
 
 
 def test_dense_overtake_reward_pays_passing_clearly_more_than_following():
