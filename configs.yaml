@@ -30,6 +30,13 @@ presets:
     train: {env_steps: 20000, prefill: 2000, envs: 8, batch_size: 16, seq_len: 16, train_ratio: 24, replay_capacity: 30000,
             wm_lr: 3.0e-4, ac_lr: 3.0e-4, eval_every: 5000, eval_episodes: 12, log_every: 1000}
     tasks:
+      lane:
+        methods:
+          # the teacher only: at 20 000 env steps two lane teachers of nine (Xeon seed 2: 53%, AMD EPYC seed 1 of the
+          # rerun: 58%) missed the same seen routes at 15 000 and 20 000 env steps; the one resumed to 30 000 drove
+          # all of them (results/measured.md). Students keep 20 000
+          dense:
+            train: {env_steps: 30000}
       # the overtake teachers that passed the lead began at 10 000-30 000 env steps, and the one that passed most
       # (seed 1) passed in 92-100% from 25 000 on (results/variants/README.md)
       overtake:

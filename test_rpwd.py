@@ -815,6 +815,8 @@ def test_the_overtake_teachers_levers_stay_with_the_teacher():
     assert (teacher.train.terminal_frac, teacher.train.reward_loss_scale, teacher.env.ot_ttc) == (0.25, 10.0, 20.0)
     for cfg in [rpwd.load_config("cpu", "overtake", m) for m in rpwd.STUDENT_METHODS] + [rpwd.load_config("cpu", "lane")]:
         assert (cfg.train.terminal_frac, cfg.train.reward_loss_scale, cfg.train.cont_scale, cfg.env.ot_ttc) == (0, 1, 1, 0)
+    # the lane teacher's longer budget is its own too
+    assert [rpwd.load_config("cpu", "lane", m).train.env_steps for m in ("dense", "sparse", "sparse_d")] == [30000, 20000, 20000]
 
 
 def test_method_table_is_complete_and_matches_configs():
