@@ -3,12 +3,14 @@ method: dense
 preset: cpu
 seed: 0
 device: cpu
-out: runs
+out: /work/rpwd_runs/m20
 teacher: ''
 env:
   bev_size: 32
   bev_metres: 40.0
   bev_behind: 0.25
+  ot_bev_metres: 28.0
+  ot_bev_behind: 0.35
   marking_width: 0.3
   control_hz: 10.0
   substeps: 2
@@ -35,12 +37,15 @@ env:
   stall_penalty: 50.0
   ot_speed_target: 5.0
   ot_speed_scale: 0.5
-  ot_progress: 2.0
+  ot_progress: 60.0
   ot_collision: 500.0
   ot_stay: 0.3
-  ot_early_dist: 10.0
-  ot_centre: 0.5
-  ot_time: 1.0
+  ot_early_dist: 16.0
+  ot_pass_lane: true
+  ot_centre: 2.0
+  ot_time: 10.0
+  ot_return: 2.0
+  ot_goal: 0.0
   ot_exceed: 200.0
   ot_overtake: 200.0
   ot_overtake_ahead: 8.0
@@ -48,6 +53,9 @@ env:
   ot_success_needs_overtake: false
   ot_band_right: 2.0
   ot_band_left: 2.0
+  ot_off_band: 500.0
+  ot_ttc: 0.0
+  ot_ttc_seconds: 3.0
   lead_swing_steer: 0.04
   lead_swing_amplitude: 0.2
   lead_swing_trigger: 20.0
@@ -63,7 +71,7 @@ model:
   unimix: 0.01
   bins: 255
 train:
-  env_steps: 20000
+  env_steps: 30000
   prefill: 2000
   batch_size: 16
   seq_len: 16
@@ -72,6 +80,7 @@ train:
   prioritized: false
   alpha: 0.7
   beta: 0.7
+  terminal_frac: 0.0
   horizon: 15
   gamma: 0.997
   lam: 0.95
@@ -92,6 +101,7 @@ train:
   entropy: 0.0003
   slow_rate: 0.02
   slowreg: 1.0
+  repval: 0.0
   retnorm_decay: 0.99
   eval_every: 5000
   eval_episodes: 12
@@ -99,6 +109,8 @@ train:
   ckpt_every: 250
   ckpt_minutes: 3.0
   envs: 8
+  scripted_envs: 0
+  scripted_eps: 0.3
   threads: 1
   bf16: auto
 method_cfg:
@@ -108,6 +120,7 @@ method_cfg:
   init_from_teacher: false
   policy_distill: false
   code_distill: false
+  demos: true
 distill:
   post_deter: 1.0
   post_stoch: 1.0

@@ -3,7 +3,7 @@ method: dense
 preset: cpu
 seed: 1
 device: cpu
-out: /work/rpwd_runs/ot
+out: /work/rpwd_runs/s20/ttcl
 teacher: ''
 env:
   bev_size: 32
@@ -54,6 +54,8 @@ env:
   ot_band_right: 2.0
   ot_band_left: 2.0
   ot_off_band: 500.0
+  ot_ttc: 20.0
+  ot_ttc_seconds: 3.0
   lead_swing_steer: 0.04
   lead_swing_amplitude: 0.2
   lead_swing_trigger: 20.0
@@ -78,14 +80,15 @@ train:
   prioritized: false
   alpha: 0.7
   beta: 0.7
+  terminal_frac: 0.25
   horizon: 15
   gamma: 0.997
   lam: 0.95
   free_nats: 1.0
   image_scale: 1.0
   vec_scale: 1.0
-  reward_loss_scale: 1.0
-  cont_scale: 1.0
+  reward_loss_scale: 10.0
+  cont_scale: 10.0
   dyn_scale: 0.5
   rep_scale: 0.1
   reward_scale: 100.0

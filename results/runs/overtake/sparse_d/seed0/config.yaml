@@ -3,7 +3,7 @@ method: sparse_d
 preset: cpu
 seed: 0
 device: cpu
-out: /work/rpwd_runs/ot
+out: /work/rpwd_runs/m20
 teacher: ''
 env:
   bev_size: 32
@@ -54,6 +54,8 @@ env:
   ot_band_right: 2.0
   ot_band_left: 2.0
   ot_off_band: 500.0
+  ot_ttc: 0.0
+  ot_ttc_seconds: 3.0
   lead_swing_steer: 0.04
   lead_swing_amplitude: 0.2
   lead_swing_trigger: 20.0
@@ -78,6 +80,7 @@ train:
   prioritized: false
   alpha: 0.7
   beta: 0.7
+  terminal_frac: 0.0
   horizon: 15
   gamma: 0.997
   lam: 0.95
@@ -98,6 +101,7 @@ train:
   entropy: 0.0003
   slow_rate: 0.02
   slowreg: 1.0
+  repval: 0.0
   retnorm_decay: 0.99
   eval_every: 5000
   eval_episodes: 12
