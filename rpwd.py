@@ -2692,6 +2692,30 @@ def summarize(runs: str | Path, valid: list[Path] | None = None) -> dict:
     return summary
 
 
+def seed_markdown(valid: list[Path]) -> str:
+    """Every seed on its own: sampled success seen / unseen, the greedy policy's in brackets, overtaken seen /
+    unseen on overtake, and the first logged env step whose training window met the goal. Three seeds are the whole sample here, so a reading
+    quotes them one by one, not only their mean."""
+    cells: dict = {}
+    for rd in valid:
+        ev = json.loads((rd / "eval.json").read_text())
+        a = {sp: b["aggregate"] for sp, b in ev["splits"].items()}
+        rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines() if '"train/success"' in l]
+        first = next((r["step"] for r in rows if r["train/success"] > 0), None)
+        cells.setdefault((ev["task"], ev["method"]), {})[ev["seed"]] = (
+            f"{a['train']['success']:.1f} / {a['test']['success']:.1f} "
+            f"({a['train']['greedy_success']:.1f} / {a['test']['greedy_success']:.1f}), "
+            + (f"overtaken {a['train']['overtaken']:.1f} / {a['test']['overtaken']:.1f}, " if "overtaken" in a["train"] else "")
+            + (f"goal from {first}" if first is not None else "goal never met"))
+    seeds = sorted({s for c in cells.values() for s in c})
+    out = ["### Per seed: sampled success seen / unseen % (greedy in brackets), overtaken seen / unseen %, first training window with a success\n",
+           "| Task | Method | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---|---|" + "---|" * len(seeds)]
+    order = {m: i for i, m in enumerate(METHODS)}
+    for (task, method), c in sorted(cells.items(), key=lambda kv: (kv[0][0], order.get(kv[0][1], 99))):
+        out.append(f"| {task} | {METHOD_NAMES.get(method, method)} | " + " | ".join(c.get(s, "–") for s in seeds) + " |")
+    return "\n".join(out) + "\n"
+
+
 def _cell(d: dict | None, key: str, digits: int) -> str:
     if not d or key not in d:
         return "–"
@@ -2864,8 +2888,8 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
                         else f"no eval.json under {runs}/<task>/<method>/seed*/; run --stage eval first")
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    (out / "tables.md").write_text(markdown_tables(summary) + "\n" + void_markdown(void) + "\n"
-                                   + wall_clock_table(*train_wall_clock(runs)))
+    (out / "tables.md").write_text(markdown_tables(summary) + "\n" + seed_markdown(valid) + "\n" + void_markdown(void)
+                                   + "\n" + wall_clock_table(*train_wall_clock(runs)))
     plot_report(valid, summary, out)
     plot_headline(summary, out)
     if (out / "runs").resolve() != runs:  # records: the valid runs under out/runs, the void ones under out/void

@@ -889,6 +889,9 @@ def test_report_aggregates_across_seeds(tmp_path):
     assert node["seen"]["n_seeds"] == 2 and summary["lane"]["sparse"]["unseen"]["n_seeds"] == 1
     md = (tmp_path / "results" / "tables.md").read_text()
     assert "Table I" in md and "Table II" in md and "92.48" in md  # the paper's number beside the kit's
+    # every seed on its own, with the greedy policy and the first training window that met the goal
+    assert "| lane | Sparse + D (ours) | 80.0 / 40.0 (40.0 / 20.0), goal from 200 | 100.0 / 60.0 (50.0 / 30.0), goal from 200 |" in md
+    assert "| lane | Dense | 0.0 / 0.0 (0.0 / 0.0), goal never met | – |" in md  # (the void seed 2 has no column)
     assert (tmp_path / "results" / "curves_lane.png").exists() and (tmp_path / "results" / "bars_lane.png").exists()
     assert (tmp_path / "results" / "headline.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "results" / "summary.json").read_text())
