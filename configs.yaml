@@ -33,8 +33,8 @@ presets:
       lane:
         methods:
           # the teacher only: at 20 000 env steps two lane teachers of nine (Xeon seed 2: 53%, AMD EPYC seed 1 of the
-          # rerun: 58%) missed the same seen routes at 15 000 and 20 000 env steps; the one resumed to 30 000 drove
-          # all of them (results/measured.md). Students keep 20 000
+          # rerun: 58%) missed the same seen routes at 15 000 and 20 000 env steps; at 30 000 all four tried (that
+          # one resumed, the rerun's three) drove every seen route (results/measured.md). Students keep 20 000
           dense:
             train: {env_steps: 30000}
       # the overtake teachers that passed the lead began at 10 000-30 000 env steps, and the one that passed most

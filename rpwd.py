@@ -2694,8 +2694,8 @@ def summarize(runs: str | Path, valid: list[Path] | None = None) -> dict:
 
 def seed_markdown(valid: list[Path]) -> str:
     """Every seed on its own: sampled success seen / unseen, the greedy policy's in brackets, overtaken seen /
-    unseen on overtake, and the first logged env step whose training window met the goal. Three seeds are the whole sample here, so a reading
-    quotes them one by one, not only their mean."""
+    unseen on overtake, and the first logged env step whose training window met the goal. Three seeds are the
+    whole sample here, so a reading quotes them one by one, not only their mean."""
     cells: dict = {}
     for rd in valid:
         ev = json.loads((rd / "eval.json").read_text())
