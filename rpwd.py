@@ -2638,6 +2638,11 @@ def mean_std(xs) -> dict:
     return {"mean": float(np.mean(xs)), "std": float(np.std(xs))}
 
 
+def train_windows(run_dir: Path) -> list[dict]:
+    """The metrics.jsonl rows that log a training window (train/success over the last 20 episodes)."""
+    return [json.loads(l) for l in (run_dir / "metrics.jsonl").read_text().splitlines() if '"train/success"' in l]
+
+
 def void_reason(run_dir: str | Path) -> str | None:
     """Why an evaluated run says nothing about its method, or None. A sparse-reward run whose training
     episodes never met the goal (train/success 0 in every logged window) compares an actor that never saw its
@@ -2646,7 +2651,7 @@ def void_reason(run_dir: str | Path) -> str | None:
     method = rd.parent.name  # runs/<task>/<method>/seed<N>
     if method not in METHODS or METHODS[method].reward != "sparse" or not (rd / "metrics.jsonl").exists():
         return None
-    wins = [json.loads(l)["train/success"] for l in (rd / "metrics.jsonl").read_text().splitlines() if '"train/success"' in l]
+    wins = [r["train/success"] for r in train_windows(rd)]
     if wins and max(wins) == 0:
         return f"never met its goal in training (train/success 0 in all {len(wins)} logged windows)"
     return None
@@ -2700,8 +2705,7 @@ def seed_markdown(valid: list[Path]) -> str:
     for rd in valid:
         ev = json.loads((rd / "eval.json").read_text())
         a = {sp: b["aggregate"] for sp, b in ev["splits"].items()}
-        rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines() if '"train/success"' in l]
-        first = next((r["step"] for r in rows if r["train/success"] > 0), None)
+        first = next((r["step"] for r in train_windows(rd) if r["train/success"] > 0), None)
         cells.setdefault((ev["task"], ev["method"]), {})[ev["seed"]] = (
             f"{a['train']['success']:.1f} / {a['test']['success']:.1f} "
             f"({a['train']['greedy_success']:.1f} / {a['test']['greedy_success']:.1f}), "
@@ -2710,9 +2714,9 @@ def seed_markdown(valid: list[Path]) -> str:
     seeds = sorted({s for c in cells.values() for s in c})
     out = ["### Per seed: sampled success seen / unseen % (greedy in brackets), overtaken seen / unseen %, first training window with a success\n",
            "| Task | Method | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---|---|" + "---|" * len(seeds)]
-    order = {m: i for i, m in enumerate(METHODS)}
-    for (task, method), c in sorted(cells.items(), key=lambda kv: (kv[0][0], order.get(kv[0][1], 99))):
-        out.append(f"| {task} | {METHOD_NAMES.get(method, method)} | " + " | ".join(c.get(s, "–") for s in seeds) + " |")
+    for task in sorted({task for task, _ in cells}):
+        for m in (m for m in METHOD_NAMES if (task, m) in cells):  # the method order of the tables above
+            out.append(f"| {task} | {METHOD_NAMES[m]} | " + " | ".join(cells[task, m].get(s, "–") for s in seeds) + " |")
     return "\n".join(out) + "\n"
 
 
