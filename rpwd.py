@@ -285,6 +285,11 @@ class HerConfig:
     # relabel only with goals at least this far (m) from the start step, masking out a copy whose window holds
     # none (logged as her/used); 0: the paper's HER. At cruise the car covers 0.55 m a step, 2.8 m in 5
     min_goal_dist: float = 0.0
+    # True: a copy's steps after its relabelled success leave every loss (the kit's HER since session 1). False
+    # (the released her_wrapper.py): only the terminal flag moves there; the episode's later steps, a crash
+    # included, stay in the copy with their own terminals and penalties. Copies end within a few steps of t0,
+    # before any crash, so with True a HER batch shows the world model 5-6x fewer crashes than a plain one
+    mask_after_success: bool = True
 
 
 @dataclass
@@ -1054,7 +1059,7 @@ gym.register("rpwd/Overtake-v0", entry_point=DrivingEnv, kwargs={"task": "overta
 
 def her_relabel(seq: dict, k: int = 4, horizon: int | None = 5, rng: np.random.Generator | None = None,
                 success_radius: float = 2.0, success_reward: float = 1.0, collision_penalty: float = 0.0,
-                min_goal_dist: float = 0.0) -> list[dict]:
+                min_goal_dist: float = 0.0, mask_after_success: bool = True) -> list[dict]:
     """Return [seq, copy_1, ..., copy_k]. Each copy takes one desired goal g = achieved_goal[t'] with t'
     strictly after a random step t0 of the same episode and at most `horizon` steps later (None: any
     later step, the authors' variant). Reward is recomputed by the sparse success test (|achieved - g| <
@@ -1063,7 +1068,8 @@ def her_relabel(seq: dict, k: int = 4, horizon: int | None = 5, rng: np.random.G
     holds none (a car that crawls or stands still), the copy is masked out whole (`her_used` False) rather than
     given a near goal, so the knob really removes goals nearer than that. Each copy's `her_free` says whether its
     success came for free: g within the success radius of where the car already was at t0 (a car standing still
-    meets every such goal at once).
+    meets every such goal at once). mask_after_success False keeps the steps after the relabelled success (the
+    released code): their reward stays 0 but for the collision penalty, and the episode's own terminals stay.
 
     seq: arrays over time T with achieved_goal (T, 2), desired_goal (T, 2), reward (T,), is_terminal (T,),
     is_first (T,), mask (T,), heading (T,) and observation keys (goal (T, 2) is rewritten to match)."""
@@ -1092,17 +1098,19 @@ def her_relabel(seq: dict, k: int = 4, horizon: int | None = 5, rng: np.random.G
         t_s = int(np.flatnonzero(hit)[0]) if hit.any() else tg
         copy = dict(seq)
         copy["desired_goal"] = np.broadcast_to(g, achieved.shape).astype(np.asarray(seq["desired_goal"]).dtype)
+        kept = same & ((t_idx <= t_s) | (not mask_after_success))  # the steps of the copy a loss sees
         reward = np.zeros(T, np.asarray(seq["reward"]).dtype)
         reward[t_s] = success_reward
         if collision_penalty and "flags" in seq:
-            reward -= collision_penalty * np.asarray(seq["flags"])[:, 0] * (t_idx <= t_s)
+            reward -= collision_penalty * np.asarray(seq["flags"])[:, 0] * kept
         copy["reward"] = reward
-        terminal = np.zeros(T, np.asarray(seq["is_terminal"]).dtype)
+        terminal = (np.asarray(seq["is_terminal"]) * (t_idx > t_s) * (not mask_after_success)).astype(
+            np.asarray(seq["is_terminal"]).dtype)  # the episode's own end, where the copy still shows it
         terminal[t_s] = 1
         copy["is_terminal"] = terminal
         if "is_last" in seq:
             copy["is_last"] = terminal.copy()
-        copy["mask"] = (np.asarray(seq["mask"]) * (same & (t_idx <= t_s) & used)).astype(np.asarray(seq["mask"]).dtype)
+        copy["mask"] = (np.asarray(seq["mask"]) * (kept & used)).astype(np.asarray(seq["mask"]).dtype)
         if "goal" in seq:
             copy["goal"] = goal_obs(g, achieved, np.asarray(seq["heading"]))
         copy["her_free"] = bool(used and np.linalg.norm(achieved[t0] - g) < success_radius)
@@ -1306,7 +1314,7 @@ class Replay:
 
 
 def her_batch(seq: dict, k: int, horizon: int | None, rng, env_cfg: EnvConfig,
-              min_goal_dist: float = 0.0) -> tuple[dict, float, float]:
+              min_goal_dist: float = 0.0, mask_after_success: bool = True) -> tuple[dict, float, float]:
     """(B, T) batch -> (B * (k + 1), T): every sequence followed by its k relabelled copies. Rewards stay
     in env units, like the replay's (the loss applies train.reward_scale). Also returns the fraction of the
     copies used (not masked out by min_goal_dist) and, of those, the fraction whose success came for free
@@ -1317,11 +1325,23 @@ def her_batch(seq: dict, k: int, horizon: int | None, rng, env_cfg: EnvConfig,
         one["is_terminal"] = one["is_terminal"].astype(np.float32)
         rows += her_relabel(one, k=k, horizon=horizon, rng=rng, success_radius=env_cfg.success_radius,
                             success_reward=env_cfg.success_reward, collision_penalty=env_cfg.collision_penalty,
-                            min_goal_dist=min_goal_dist)
+                            min_goal_dist=min_goal_dist, mask_after_success=mask_after_success)
     copies = [r for r in rows if "her_used" in r]
     free = [r["her_free"] for r in copies if r["her_used"]]
     return ({key: np.stack([np.asarray(r[key]) for r in rows]) for key in seq},
             float(np.mean([r["her_used"] for r in copies])) if copies else 0.0, float(np.mean(free)) if free else 0.0)
+
+
+def batch_events(seq: dict) -> dict:
+    """What one (B, T) batch shows the world model: the steps its losses see (mask > 0) and, per 1 000 of them,
+    crashes (the collision flag) and successes (a terminal step with a positive reward). HER's copies end at
+    their relabelled success, so they add successes and, with her.mask_after_success, no crash."""
+    seen = np.asarray(seq["mask"]) > 0
+    crash = (np.asarray(seq["flags"])[..., 0] > 0) & seen
+    success = (np.asarray(seq["is_terminal"]) > 0) & (np.asarray(seq["reward"]) > 0) & seen & ~crash
+    n = int(seen.sum())
+    return {"batch/steps": float(n), "batch/crashes_per_1k": 1e3 * crash.sum() / max(n, 1),
+            "batch/successes_per_1k": 1e3 * success.sum() / max(n, 1)}
 
 
 # =====================================================================================================
@@ -2425,10 +2445,12 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             seq, starts, weights = replay.sample(base_batch, tr.seq_len, tr.terminal_frac)
             if mc.her:
                 seq, used, free = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env,
-                                            cfg.her.min_goal_dist)
+                                            cfg.her.min_goal_dist, cfg.her.mask_after_success)
                 weights = np.repeat(weights, k_plus_1)
+            events = batch_events(seq)
             logs, seq_loss = agent.update(seq, weights if tr.prioritized else None,
                                           where=f"update {st['updates'] + 1} of {ckpt_path.parent}")
+            logs.update(events)
             if mc.her:
                 logs["her/used"] = used  # copies not masked out by her.min_goal_dist
                 logs["her/free"] = free  # of those, relabelled successes a car standing still would also get

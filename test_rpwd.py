@@ -1720,6 +1720,37 @@ def test_her_free_successes_and_the_minimum_goal_distance():
     assert not any(c["her_free"] for c in far) and np.mean([c["her_free"] for c in copies]) > 0.5
 
 
+def test_her_steps_after_the_relabelled_success_and_what_a_batch_shows():
+    """A car that crashes at the end of its episode, the next one starting in the same sequence. The kit's HER
+    ends every copy at its relabelled success, so no copy shows the crash; her.mask_after_success False (the
+    released code) keeps the episode's later steps, the crash's terminal and penalty with them, and still masks
+    the other episode. batch_events counts what the losses see."""
+    seq = _line_seq(T=16, spacing=1.0, firsts=(0, 12))
+    seq["flags"] = np.zeros((16, 2), np.float32)
+    seq["flags"][11, 0] = seq["is_terminal"][11] = 1  # the crash ends the first episode
+    seq["reward"][11] = -150.0
+    kw = dict(k=40, horizon=5, success_reward=200.0, collision_penalty=150.0)
+    cut = rpwd.her_relabel(seq, rng=np.random.default_rng(0), **kw)[1:]
+    kept = rpwd.her_relabel(seq, rng=np.random.default_rng(0), mask_after_success=False, **kw)[1:]
+    first = [i for i, c in enumerate(cut) if c["her_t0"] < 11]  # copies of the crashing episode
+    assert first and len(first) < len(cut)
+    for i, (c, d) in enumerate(zip(cut, kept)):
+        t_s = int(np.flatnonzero(c["is_terminal"])[0])
+        assert np.array_equal(c["desired_goal"], d["desired_goal"]) and d["is_terminal"][t_s] == 1  # same draws
+        episode = np.arange(16) < 12 if c["her_t0"] < 12 else np.arange(16) >= 12
+        assert np.array_equal(d["mask"] > 0, episode)  # the whole episode, never the other one
+        assert np.all(c["mask"][t_s + 1:] == 0) and c["reward"][t_s] == d["reward"][t_s]
+        if i in first and t_s < 11:
+            assert d["is_terminal"][11] == 1 and d["reward"][11] == -150.0 and c["mask"][11] == 0
+            assert d["reward"][t_s + 1:11].sum() == 0  # no second success after the first
+    stack = lambda rows: {k: np.stack([r[k] for r in rows]) for k in ("mask", "flags", "is_terminal", "reward")}
+    ev_cut, ev_kept, ev_plain = (rpwd.batch_events(stack(r)) for r in (cut, kept, [seq]))
+    assert ev_plain == {"batch/steps": 16.0, "batch/crashes_per_1k": 1e3 / 16, "batch/successes_per_1k": 0.0}
+    assert ev_cut["batch/crashes_per_1k"] < ev_kept["batch/crashes_per_1k"] and ev_kept["batch/crashes_per_1k"] > 0
+    assert ev_cut["batch/successes_per_1k"] > ev_kept["batch/successes_per_1k"] > 0
+    assert ev_cut["batch/steps"] < ev_kept["batch/steps"]
+
+
 def test_matrix_job_failure_is_one_line_and_stops_the_matrix(tmp_path, monkeypatch):
     monkeypatch.setattr(rpwd, "MATRIX_METHODS", ("sparse",))
     monkeypatch.setattr(rpwd, "ABLATIONS", ())
