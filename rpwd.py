@@ -285,10 +285,10 @@ class HerConfig:
     # relabel only with goals at least this far (m) from the start step, masking out a copy whose window holds
     # none (logged as her/used); 0: the paper's HER. At cruise the car covers 0.55 m a step, 2.8 m in 5
     min_goal_dist: float = 0.0
-    # True: a copy's steps after its relabelled success leave every loss (the kit's HER since session 1). False
-    # (the released her_wrapper.py): only the terminal flag moves there; the episode's later steps, a crash
-    # included, stay in the copy with their own terminals and penalties. Copies end within a few steps of t0,
-    # before any crash, so with True a HER batch shows the world model 5-6x fewer crashes than a plain one
+    # True: a copy's steps after its relabelled success leave every loss (the kit's HER). False (the released
+    # her_wrapper.py): only the terminal flag moves there; the episode's later steps, a crash included, stay in
+    # the copy with their own terminals and penalties. Copies end within a few steps of t0, before any crash, so
+    # with True a lane HER batch showed the world model 4-5x fewer crashes than a plain one (results/measured.md)
     mask_after_success: bool = True
 
 
