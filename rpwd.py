@@ -152,6 +152,12 @@ class EnvConfig:
     ot_goal: float = 0.0
     ot_exceed: float = 200.0
     ot_overtake: float = 200.0
+    # True: ot_overtake is paid as the ego comes back, not on the one step it is within ot_overtake_centre of the
+    # spawn lane's centre (sub-pixel at 0.875 m a pixel, so no teacher's reward head learnt it: 20 where 224 came,
+    # results/measured.md). Past the window, each step pays ot_overtake x the metres newly gained toward that
+    # line / (lane_width - ot_overtake_centre), counted from where the ego was when the window closed; the
+    # overtake's step pays what is left, so the sum is ot_overtake exactly as before, and staying out earns none
+    ot_overtake_spread: bool = False
     ot_overtake_ahead: float = 8.0  # m ahead of the lead ...
     ot_overtake_centre: float = 0.68  # ... and this close to the spawn lane centre
     # success is reaching the goal line, in either lane (paper's metric, authors' sparse reward); True also demands
@@ -797,7 +803,7 @@ def overtake_dense_terms(st: dict, cfg: EnvConfig) -> dict:
         "lane_centre": centre,
         "time": -cfg.ot_time,
         "exceed": cfg.ot_exceed * st["exceed_new"],
-        "overtake": cfg.ot_overtake * st["overtaken_new"],
+        "overtake": cfg.ot_overtake * (st["return_gain"] if cfg.ot_overtake_spread else st["overtaken_new"]),
         "goal": cfg.ot_goal * (st["success"] and st["overtaken"]),
     }
 
@@ -896,6 +902,7 @@ class DrivingEnv(gym.Env):
         self.t, self.stalled_s = 0, 0.0
         self.over_marking = False
         self.exceeded = self.overtaken = False
+        self.back_best, self.back_paid = None, 0.0
         if route.lead is not None:
             self.lead_s = route.s_spawn + route.lead["gap"]
             self.lead_d, self.lead_dir, self.lead_swinging = 0.0, 1.0, False
@@ -957,9 +964,18 @@ class DrivingEnv(gym.Env):
         self.exceeded |= exceed_new
         overtaken_new = (route.lead is not None and self.exceeded and not self.overtaken
                          and st["lead_gap"] <= -cfg.ot_overtake_ahead and abs(y) <= cfg.ot_overtake_centre)
+        # the way back past the window, as a fraction of one lane change (ot_overtake_spread pays it): metres
+        # newly gained toward ot_overtake_centre, never the same ground twice; the overtake's step gets the rest
+        return_gain = 0.0
+        if route.lead is not None and self.exceeded and not self.overtaken and st["lead_gap"] <= -cfg.ot_overtake_ahead:
+            span = cfg.lane_width - cfg.ot_overtake_centre
+            to_go = min(max(abs(y) - cfg.ot_overtake_centre, 0.0), span)
+            self.back_best = to_go if self.back_best is None else self.back_best  # the window just closed
+            return_gain = 1.0 - self.back_paid if overtaken_new else max(self.back_best - to_go, 0.0) / span
+            self.back_best, self.back_paid = min(self.back_best, to_go), self.back_paid + return_gain
         self.overtaken |= overtaken_new
         st.update(exceed=self.exceeded, overtaken=self.overtaken, exceed_new=exceed_new,
-                  overtaken_new=overtaken_new)
+                  overtaken_new=overtaken_new, return_gain=return_gain)
         # termination (paper Sec. term-criteria)
         near_goal = np.linalg.norm(self.ego.position - self.goal_xy) < cfg.success_radius
         in_band = route.lead is None or -cfg.ot_band_right <= y <= cfg.lane_width + cfg.ot_band_left

@@ -30,7 +30,7 @@ def step_state(**kw):
     """A neutral step of privileged quantities: on the centre line at cruise speed, nothing happening."""
     st = dict(lateral_offset=0.0, heading_error=0.0, speed=CFG.cruise_kmh / 3.6, v_par=CFG.cruise_kmh / 3.6,
               v_perp=0.0, ds=0.5, collision=False, lane_invasion=False, stalled_s=0.0, success=False,
-              spawn_offset=0.0, lead_gap=30.0, overtaken=False, exceed_new=False, overtaken_new=False, off_band=False,
+              spawn_offset=0.0, lead_gap=30.0, overtaken=False, exceed_new=False, overtaken_new=False, return_gain=0.0, off_band=False,
               ttc=math.inf)
     st.update(kw)
     return st
@@ -111,6 +111,21 @@ def test_overtake_dense_signs():
     assert g(lead_gap=3.0, spawn_offset=4.0)["lane_discipline"] == 0 == g(lead_gap=3.0)["lane_discipline"]
     assert g(lead_gap=30.0, spawn_offset=4.0)["lane_centre"] == 0 == g(lead_gap=-5.0, spawn_offset=4.0)["lane_centre"]
     assert g(lead_gap=-20.0, spawn_offset=2.5)["lane_centre"] < 0 and g(off_band=True)["off_band"] == 0
+
+
+def test_overtake_spread_pays_the_way_back():
+    """env.ot_overtake_spread: the same ot_overtake in sum, paid over the steps of the return instead of the one
+    step within ot_overtake_centre of the spawn lane; staying out past the lead earns none of it."""
+    drivers, paid = rpwd.overtake_drivers(), {}
+    for spread in (False, True):
+        env = rpwd.make_env("overtake", "train", "dense", seed=0, ot_overtake_spread=spread)
+        for k in ("full", "pass_and_stay"):
+            ep = rpwd.run_episode(env, drivers[k], route=0, seed=0)
+            paid[spread, k] = [i["reward_terms"]["overtake"] for i in ep["infos"][1:]]
+    assert sum(paid[False, "full"]) == pytest.approx(sum(paid[True, "full"])) == CFG.ot_overtake
+    assert sum(x > 0 for x in paid[False, "full"]) == 1 and sum(x > 0 for x in paid[True, "full"]) >= 10
+    assert max(paid[True, "full"]) < 0.1 * CFG.ot_overtake  # no step carries the bonus
+    assert sum(paid[True, "pass_and_stay"]) == sum(paid[False, "pass_and_stay"]) == 0
 
 
 def test_overtake_view_is_closer_than_the_lane_view():
