@@ -46,10 +46,14 @@ presets:
           # three teachers without these rammed the lead; with them, seeds 0 and 1 pass it without a crash and
           # seed 2 still rams (results/measured.md). A quarter of each batch holds a terminal step, the reward and
           # continuation losses x10, and a time-to-collision term in the dense reward (the approach, not only
-          # the crash). The same levers made a lane teacher and two overtake students worse, so only here
+          # the crash). The same levers made a lane teacher and two overtake students worse, so only here.
+          # None of those teachers came back into its lane after the pass; with three of the eight envs driven by
+          # the scripted overtake (demonstrations of the way back, the privileged teacher's only) and the +200
+          # overtake bonus paid over the way back (ot_overtake_spread) seed 0 completes the overtake in 96.7% of
+          # the seen episodes and seed 2 passes without a crash (results/measured.md, session 23)
           dense:
-            env: {ot_ttc: 20.0}
-            train: {terminal_frac: 0.25, reward_loss_scale: 10.0, cont_scale: 10.0}
+            env: {ot_ttc: 20.0, ot_overtake_spread: true}
+            train: {terminal_frac: 0.25, reward_loss_scale: 10.0, cont_scale: 10.0, scripted_envs: 3}
   # the paper's Tables wm-arch and ac-train, for a GPU
   paper:
     env: {bev_size: 128}

@@ -824,12 +824,14 @@ def test_a_preset_can_hold_a_block_for_one_task(monkeypatch):
 
 
 def test_the_overtake_teachers_levers_stay_with_the_teacher():
-    """configs.yaml: the cpu overtake teacher has the terminal-step levers and the time-to-collision term; its
-    students and the lane teacher have neither."""
+    """configs.yaml: the cpu overtake teacher has the terminal-step levers, the time-to-collision term, the spread
+    overtake bonus and three scripted envs; its students and the lane teacher have none of them."""
     teacher = rpwd.load_config("cpu", "overtake", "dense")
     assert (teacher.train.terminal_frac, teacher.train.reward_loss_scale, teacher.env.ot_ttc) == (0.25, 10.0, 20.0)
+    assert teacher.train.scripted_envs == 3 and teacher.env.ot_overtake_spread
     for cfg in [rpwd.load_config("cpu", "overtake", m) for m in rpwd.STUDENT_METHODS] + [rpwd.load_config("cpu", "lane")]:
         assert (cfg.train.terminal_frac, cfg.train.reward_loss_scale, cfg.train.cont_scale, cfg.env.ot_ttc) == (0, 1, 1, 0)
+        assert (cfg.train.scripted_envs, cfg.env.ot_overtake_spread) == (0, False)
     # the lane teacher's longer budget is its own too
     assert [rpwd.load_config("cpu", "lane", m).train.env_steps for m in ("dense", "sparse", "sparse_d")] == [30000, 20000, 20000]
 
