@@ -30,8 +30,8 @@ def step_state(**kw):
     """A neutral step of privileged quantities: on the centre line at cruise speed, nothing happening."""
     st = dict(lateral_offset=0.0, heading_error=0.0, speed=CFG.cruise_kmh / 3.6, v_par=CFG.cruise_kmh / 3.6,
               v_perp=0.0, ds=0.5, collision=False, lane_invasion=False, stalled_s=0.0, success=False,
-              spawn_offset=0.0, lead_gap=30.0, overtaken=False, exceed_new=False, overtaken_new=False, return_gain=0.0, off_band=False,
-              ttc=math.inf)
+              spawn_offset=0.0, lead_gap=30.0, overtaken=False, exceed_new=False, overtaken_new=False, off_band=False,
+              ttc=math.inf, return_gain=0.0)
     st.update(kw)
     return st
 
