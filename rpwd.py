@@ -962,12 +962,14 @@ class DrivingEnv(gym.Env):
         st["distance"] = float(np.linalg.norm(self.ego.position - prev))
         exceed_new = route.lead is not None and not self.exceeded and st["lead_gap"] < 0
         self.exceeded |= exceed_new
-        overtaken_new = (route.lead is not None and self.exceeded and not self.overtaken
-                         and st["lead_gap"] <= -cfg.ot_overtake_ahead and abs(y) <= cfg.ot_overtake_centre)
-        # the way back past the window, as a fraction of one lane change (ot_overtake_spread pays it): metres
-        # newly gained toward ot_overtake_centre, never the same ground twice; the overtake's step gets the rest
+        # passed, ot_overtake_ahead m past the lead, not yet back: the overtake counts once within ot_overtake_centre
+        coming_back = (route.lead is not None and self.exceeded and not self.overtaken
+                       and st["lead_gap"] <= -cfg.ot_overtake_ahead)
+        overtaken_new = coming_back and abs(y) <= cfg.ot_overtake_centre
+        # the way back, as a fraction of one lane change (ot_overtake_spread pays it): metres newly gained toward
+        # ot_overtake_centre, never the same ground twice; the overtake's step gets the rest
         return_gain = 0.0
-        if route.lead is not None and self.exceeded and not self.overtaken and st["lead_gap"] <= -cfg.ot_overtake_ahead:
+        if coming_back:
             span = cfg.lane_width - cfg.ot_overtake_centre
             to_go = min(max(abs(y) - cfg.ot_overtake_centre, 0.0), span)
             self.back_best = to_go if self.back_best is None else self.back_best  # the window just closed
