@@ -2737,27 +2737,53 @@ def summarize(runs: str | Path, valid: list[Path] | None = None) -> dict:
     return summary
 
 
-def seed_markdown(valid: list[Path]) -> str:
-    """Every seed on its own: sampled success seen / unseen, the greedy policy's in brackets, overtaken seen /
-    unseen on overtake, and the first logged env step whose training window met the goal. Three seeds are the
-    whole sample here, so a reading quotes them one by one, not only their mean."""
+def per_seed_markdown(valid: list[Path], title: str, cell) -> str:
+    """A task x method table with a column per seed, cell(run_dir, eval_json) -> str in each. Three seeds are
+    the whole sample here, so a reading quotes them one by one, not only their mean."""
     cells: dict = {}
     for rd in valid:
         ev = json.loads((rd / "eval.json").read_text())
-        a = {sp: b["aggregate"] for sp, b in ev["splits"].items()}
-        first = next((r["step"] for r in train_windows(rd) if r["train/success"] > 0), None)
-        cells.setdefault((ev["task"], ev["method"]), {})[ev["seed"]] = (
-            f"{a['train']['success']:.1f} / {a['test']['success']:.1f} "
-            f"({a['train']['greedy_success']:.1f} / {a['test']['greedy_success']:.1f}), "
-            + (f"overtaken {a['train']['overtaken']:.1f} / {a['test']['overtaken']:.1f}, " if "overtaken" in a["train"] else "")
-            + (f"goal from {first}" if first is not None else "goal never met"))
+        cells.setdefault((ev["task"], ev["method"]), {})[ev["seed"]] = cell(rd, ev)
     seeds = sorted({s for c in cells.values() for s in c})
-    out = ["### Per seed: sampled success seen / unseen % (greedy in brackets), overtaken seen / unseen %, first training window with a success\n",
-           "| Task | Method | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---|---|" + "---|" * len(seeds)]
+    out = [f"### {title}\n", "| Task | Method | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+           "|---|---|" + "---|" * len(seeds)]
     for task in sorted({task for task, _ in cells}):
         for m in (m for m in METHOD_NAMES if (task, m) in cells):  # the method order of the tables above
             out.append(f"| {task} | {METHOD_NAMES[m]} | " + " | ".join(cells[task, m].get(s, "–") for s in seeds) + " |")
     return "\n".join(out) + "\n"
+
+
+def seed_markdown(valid: list[Path]) -> str:
+    """Every seed on its own: sampled success seen / unseen, the greedy policy's in brackets, overtaken seen /
+    unseen on overtake, and the first logged env step whose training window met the goal."""
+    def cell(rd: Path, ev: dict) -> str:
+        a = {sp: b["aggregate"] for sp, b in ev["splits"].items()}
+        first = next((r["step"] for r in train_windows(rd) if r["train/success"] > 0), None)
+        return (f"{a['train']['success']:.1f} / {a['test']['success']:.1f} "
+                f"({a['train']['greedy_success']:.1f} / {a['test']['greedy_success']:.1f}), "
+                + (f"overtaken {a['train']['overtaken']:.1f} / {a['test']['overtaken']:.1f}, " if "overtaken" in a["train"] else "")
+                + (f"goal from {first}" if first is not None else "goal never met"))
+    return per_seed_markdown(valid, "Per seed: sampled success seen / unseen % (greedy in brackets), overtaken seen / "
+                             "unseen %, first training window with a success", cell)
+
+
+def actor_markdown(valid: list[Path]) -> str:
+    """Every seed's actor at the end of training: its entropy (mean of the last 5 logged updates; a uniform
+    actor has ln |A|), the largest return scale S of any logged update, and the sampled success of each training
+    evaluation. The actor's advantages are divided by max(1, S): an imagination whose returns never span 1 (S
+    at its floor) leaves the actor next to no signal, and a near-uniform actor's success rests on small logit
+    margins that any update can move."""
+    def cell(rd: Path, ev: dict) -> str:
+        rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
+        ac = [r for r in rows if "ac/entropy" in r]
+        evals = ", ".join(f"{r['eval/success']:.0f}" for r in rows if "eval/success" in r) or "none"
+        if not ac:
+            return f"no update logged; evaluations {evals}"
+        ent = sum(r["ac/entropy"] for r in ac[-5:]) / len(ac[-5:])
+        return f"{ent:.2f}, S ≤ {max(r.get('ac/return_scale', 1.0) for r in ac):.2f}; evaluations {evals}"
+    uniform = math.log(len(THROTTLES) * len(STEERS))
+    return per_seed_markdown(valid, f"The actor at the end of training, per seed: entropy [nats] (uniform: {uniform:.2f}), "
+                             "largest return scale S, sampled success % of each training evaluation", cell)
 
 
 def _cell(d: dict | None, key: str, digits: int) -> str:
@@ -2932,7 +2958,8 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
                         else f"no eval.json under {runs}/<task>/<method>/seed*/; run --stage eval first")
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    (out / "tables.md").write_text(markdown_tables(summary) + "\n" + seed_markdown(valid) + "\n" + void_markdown(void)
+    (out / "tables.md").write_text(markdown_tables(summary) + "\n" + seed_markdown(valid) + "\n" + actor_markdown(valid)
+                                   + "\n" + void_markdown(void)
                                    + "\n" + wall_clock_table(*train_wall_clock(runs)))
     plot_report(valid, summary, out)
     plot_headline(summary, out)

@@ -897,6 +897,9 @@ def test_report_aggregates_across_seeds(tmp_path):
     (runs / "lane" / "sparse" / "seed0" / "checkpoint.pt").write_bytes(b"big")
     (runs / "lane" / "sparse" / "seed0" / "argv.json").write_text(json.dumps(
         {"machine": {"cpu_model": "Test Xeon", "cpu_bf16_flags": [], "torch_threads": 1}, "precision": {"bf16": False}}))
+    with open(runs / "lane" / "sparse" / "seed0" / "metrics.jsonl", "a") as f:  # two updates' actor logs
+        f.write("\n" + "\n".join(json.dumps({"step": s, "ac/entropy": e, "ac/return_scale": r})
+                                   for s, e, r in ((150, 2.2, 1.0), (200, 1.8, 3.5))))
     _fake_run(runs, "lane", "sparse_d", 2, 0.0, 0.0, train_success=(0.0, 0.0))  # never met its goal: void
     _fake_run(runs, "lane", "dense", 0, 0.0, 0.0, train_success=(0.0, 0.0))  # a dense run is never void
     summary = rpwd.report(runs, tmp_path / "results")
@@ -909,6 +912,10 @@ def test_report_aggregates_across_seeds(tmp_path):
     # every seed on its own, with the greedy policy and the first training window that met the goal
     assert "| lane | Sparse + D (ours) | 80.0 / 40.0 (40.0 / 20.0), goal from 200 | 100.0 / 60.0 (50.0 / 30.0), goal from 200 |" in md
     assert "| lane | Dense | 0.0 / 0.0 (0.0 / 0.0), goal never met | – |" in md  # (the void seed 2 has no column)
+    # the actor at the end: mean entropy of the last updates, the largest return scale, every training evaluation
+    assert "entropy [nats] (uniform: 2.30)" in md
+    assert "| lane | Sparse | 2.00, S ≤ 3.50; evaluations 5, 10 |" in md
+    assert "| lane | Sparse + D (ours) | no update logged; evaluations 40, 80 | no update logged; evaluations 50, 100 |" in md
     assert (tmp_path / "results" / "curves_lane.png").exists() and (tmp_path / "results" / "bars_lane.png").exists()
     assert (tmp_path / "results" / "headline.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "results" / "summary.json").read_text())
