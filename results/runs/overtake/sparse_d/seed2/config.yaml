@@ -3,7 +3,7 @@ method: sparse_d
 preset: cpu
 seed: 2
 device: cpu
-out: /work/rpwd_runs/m20
+out: /work/rpwd_runs/m24
 teacher: ''
 env:
   bev_size: 32
@@ -48,6 +48,7 @@ env:
   ot_goal: 0.0
   ot_exceed: 200.0
   ot_overtake: 200.0
+  ot_overtake_spread: false
   ot_overtake_ahead: 8.0
   ot_overtake_centre: 0.68
   ot_success_needs_overtake: false
@@ -140,3 +141,4 @@ her:
   k: 4
   horizon: 5
   min_goal_dist: 0.0
+  mask_after_success: true

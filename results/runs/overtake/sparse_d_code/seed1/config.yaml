@@ -1,9 +1,9 @@
 task: overtake
-method: sparse_d_her
+method: sparse_d_code
 preset: cpu
 seed: 1
 device: cpu
-out: /work/rpwd_runs/m20
+out: /work/rpwd_runs/m24
 teacher: ''
 env:
   bev_size: 32
@@ -48,6 +48,7 @@ env:
   ot_goal: 0.0
   ot_exceed: 200.0
   ot_overtake: 200.0
+  ot_overtake_spread: false
   ot_overtake_ahead: 8.0
   ot_overtake_centre: 0.68
   ot_success_needs_overtake: false
@@ -115,11 +116,11 @@ train:
   bf16: auto
 method_cfg:
   reward: sparse
-  her: true
+  her: false
   distill: true
   init_from_teacher: false
   policy_distill: false
-  code_distill: false
+  code_distill: true
   demos: false
 distill:
   post_deter: 1.0
@@ -140,3 +141,4 @@ her:
   k: 4
   horizon: 5
   min_goal_dist: 0.0
+  mask_after_success: true
