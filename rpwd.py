@@ -2770,9 +2770,9 @@ def seed_markdown(valid: list[Path]) -> str:
 def actor_markdown(valid: list[Path]) -> str:
     """Every seed's actor at the end of training: its entropy (mean of the last 5 logged updates; a uniform
     actor has ln |A|), the largest return scale S of any logged update, and the sampled success of each training
-    evaluation. The actor's advantages are divided by max(1, S): an imagination whose returns never span 1 (S
-    at its floor) leaves the actor next to no signal, and a near-uniform actor's success rests on small logit
-    margins that any update can move."""
+    evaluation. The actor's advantages are divided by max(1, S): where the imagined returns never span 1 (S at
+    its floor) they go in unnormalised, and a near-uniform actor's success rests on small logit margins that any
+    update can move."""
     def cell(rd: Path, ev: dict) -> str:
         rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
         ac = [r for r in rows if "ac/entropy" in r]
