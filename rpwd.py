@@ -820,6 +820,7 @@ def sparse_reward(success: bool, collision: bool, cfg: EnvConfig) -> float:
 
 THROTTLES = (0.0, 0.3)
 STEERS = (-0.2, -0.1, 0.0, 0.1, 0.2)  # positive steers left (increases heading) in both tasks
+N_ACTIONS = len(THROTTLES) * len(STEERS)  # a = throttle_index * len(STEERS) + steer_index
 
 
 def action_to_controls(a: int) -> tuple[float, float]:
@@ -871,7 +872,7 @@ class DrivingEnv(gym.Env):
             "flags": spaces.Box(0.0, 1.0, (2,), np.float32),
             "goal": spaces.Box(-1e4, 1e4, (2,), np.float32),  # metres; routes are far shorter
         })
-        self.action_space = spaces.Discrete(len(THROTTLES) * len(STEERS))
+        self.action_space = spaces.Discrete(N_ACTIONS)
         self.dt = 1.0 / cfg.control_hz
         v_star = cfg.cruise_kmh / 3.6  # throttle 0.3 settles where gain * 0.3 = drag * v* + rolling
         self.throttle_gain = (cfg.drag * v_star + cfg.rolling) / THROTTLES[1]
@@ -934,7 +935,7 @@ class DrivingEnv(gym.Env):
 
     def step(self, action):
         if not self.action_space.contains(action):
-            raise RpwdError(f"action {action!r} is not in Discrete(10)")
+            raise RpwdError(f"action {action!r} is not in Discrete({N_ACTIONS})")
         cfg, route = self.cfg, self.route
         throttle, steer = action_to_controls(int(action))
         prev = self.ego.position.copy()
@@ -2768,8 +2769,8 @@ def seed_markdown(valid: list[Path]) -> str:
 
 
 def actor_markdown(valid: list[Path]) -> str:
-    """Every seed's actor at the end of training: its entropy (mean of the last 5 logged updates; a uniform
-    actor has ln |A|), the largest return scale S of any logged update, and the sampled success of each training
+    """Every seed's actor at the end of training: its entropy (mean of the last 5 logged rows; a uniform
+    actor has ln |A|), the largest return scale S of any logged row, and the sampled success of each training
     evaluation. The actor's advantages are divided by max(1, S): where the imagined returns never span 1 (S at
     its floor) they go in unnormalised, and a near-uniform actor's success rests on small logit margins that any
     update can move."""
@@ -2779,9 +2780,10 @@ def actor_markdown(valid: list[Path]) -> str:
         evals = ", ".join(f"{r['eval/success']:.0f}" for r in rows if "eval/success" in r) or "none"
         if not ac:
             return f"no update logged; evaluations {evals}"
-        ent = sum(r["ac/entropy"] for r in ac[-5:]) / len(ac[-5:])
+        last = ac[-5:]
+        ent = sum(r["ac/entropy"] for r in last) / len(last)
         return f"{ent:.2f}, S ≤ {max(r.get('ac/return_scale', 1.0) for r in ac):.2f}; evaluations {evals}"
-    uniform = math.log(len(THROTTLES) * len(STEERS))
+    uniform = math.log(N_ACTIONS)
     return per_seed_markdown(valid, f"The actor at the end of training, per seed: entropy [nats] (uniform: {uniform:.2f}), "
                              "largest return scale S, sampled success % of each training evaluation", cell)
 
