@@ -67,6 +67,7 @@ ROOT = Path(__file__).resolve().parent
 TASKS = ("lane", "overtake")
 SPLITS = ("train", "test")
 REWARDS = ("dense", "sparse")
+TWOHOT_SPACES = ("symlog", "symexp")  # model.twohot (see TwoHot)
 
 
 class RpwdError(ValueError):
@@ -191,7 +192,8 @@ class ModelConfig:
     units: int = 256  # reward, continuation, actor and critic MLP width
     layers: int = 2  # ... and depth
     unimix: float = 0.01  # mix 1% uniform into every categorical (latents and actor)
-    bins: int = 255  # symlog two-hot bins for reward and critic
+    bins: int = 255  # two-hot bins for reward and critic
+    twohot: str = "symlog"  # symlog | symexp: how those heads' bins read as values (see TwoHot)
 
 
 @dataclass
@@ -429,6 +431,7 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     check_choice("device", cfg.device.split(":")[0], ("cpu", "cuda"))
     check_choice("method_cfg.reward", cfg.method_cfg.reward, REWARDS)
     check_choice("train.bf16", cfg.train.bf16, BF16_CHOICES)
+    check_choice("model.twohot", cfg.model.twohot, TWOHOT_SPACES)
     if cfg.train.envs < 1:
         raise RpwdError(f"train.envs must be >= 1, got {cfg.train.envs}")
     if not 0 <= cfg.train.scripted_envs < cfg.train.envs:  # at least one env for the agent's own episodes
@@ -824,12 +827,12 @@ N_ACTIONS = len(THROTTLES) * len(STEERS)  # a = throttle_index * len(STEERS) + s
 
 
 def action_to_controls(a: int) -> tuple[float, float]:
-    """a = throttle index * 5 + steer index (authors' layout)."""
-    return THROTTLES[a // 5], STEERS[a % 5]
+    """a = throttle index * len(STEERS) + steer index (authors' layout)."""
+    return THROTTLES[a // len(STEERS)], STEERS[a % len(STEERS)]
 
 
 def controls_to_action(throttle_idx: int, steer_idx: int) -> int:
-    return throttle_idx * 5 + steer_idx
+    return throttle_idx * len(STEERS) + steer_idx
 
 
 class Ego(Vehicle):
@@ -1159,7 +1162,7 @@ def scripted_overtake_action(info: dict, lane_width: float = 4.0, pull_out: floa
 def scripted_follow_action(info: dict, keep: float = 12.0) -> int:
     """Stay in the spawn lane behind the lead: lane keeping, throttle only while more than `keep` m behind."""
     lane = scripted_lane_action(info, offset=info["spawn_offset"])
-    return lane if info["lead_gap"] > keep else controls_to_action(0, lane % 5)
+    return lane if info["lead_gap"] > keep else controls_to_action(0, lane % len(STEERS))
 
 
 def overtake_drivers(lane_width: float = 4.0) -> dict:
@@ -1382,13 +1385,25 @@ def symexp(x):
 
 
 class TwoHot:
-    """Symlog two-hot over `bins` equally spaced bins in [-20, 20] of symlog space (DreamerV3)."""
+    """Two-hot over `bins` bins for the reward and critic heads (DreamerV3). space "symlog" (the 2023 paper, the
+    authors' agent): bins equally spaced in [-20, 20] of symlog space, two-hot in that space, and the
+    prediction symexp of the mean bin position. "symexp" (DreamerV3's later heads): the same bins mapped to
+    real values by symexp, two-hot between real values, and the prediction the probability-weighted mean of
+    the bins. The two differ on a head that is unsure: 1% of the mass on +200 predicts 0.05 in symlog space
+    (symexp(0.01 * symlog 200)) and 2.0 in symexp space, so only the latter carries a rare sparse reward into
+    imagination at its expected size."""
 
-    def __init__(self, bins: int = 255, device="cpu"):
-        self.bins = torch.linspace(-20.0, 20.0, bins, device=device)
+    def __init__(self, bins: int = 255, device="cpu", space: str = "symlog"):
+        check_choice("model.twohot", space, TWOHOT_SPACES)
+        self.space = space
+        if space == "symlog":
+            self.bins = torch.linspace(-20.0, 20.0, bins, device=device)
+        else:  # a grid mirrored exactly about 0 (with 0 itself for odd bins), so a uniform head predicts 0
+            half = symexp(torch.linspace(-20.0, 0.0, (bins + 1) // 2, device=device))
+            self.bins = torch.cat([half, -half[:-1].flip(0)] if bins % 2 else [half, -half.flip(0)])
 
     def encode(self, y: torch.Tensor) -> torch.Tensor:
-        x = symlog(y).clamp(self.bins[0], self.bins[-1])
+        x = (symlog(y) if self.space == "symlog" else y).clamp(self.bins[0], self.bins[-1])
         hi = torch.bucketize(x, self.bins).clamp(1, len(self.bins) - 1)  # bins[hi-1] <= x <= bins[hi]
         lo = hi - 1
         w_hi = (x - self.bins[lo]) / (self.bins[hi] - self.bins[lo])
@@ -1399,7 +1414,14 @@ class TwoHot:
 
     def decode(self, logits: torch.Tensor) -> torch.Tensor:
         # float32: a bf16 softmax over 255 bins is off by 0.2-0.4% in the decoded value
-        return symexp((logits.float().softmax(-1) * self.bins).sum(-1))
+        probs = logits.float().softmax(-1)
+        if self.space == "symlog":
+            return symexp((probs * self.bins).sum(-1))
+        # pairs of bins summed from the middle out: a left-to-right sum of bins up to +-4.9e8 leaves a uniform
+        # (zero-initialised) head far from 0 in float32, where the symmetric sum gives exactly 0
+        n, m = len(self.bins), len(self.bins) // 2
+        wb = probs * self.bins
+        return (wb[..., :m].flip(-1) + wb[..., n - m:]).sum(-1) + (wb[..., m] if n % 2 else 0.0)
 
     def loss(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Cross-entropy of the two-hot target under the predicted bins, per element (float32)."""
@@ -1585,7 +1607,7 @@ def feat_of(deter: torch.Tensor, stoch: torch.Tensor) -> torch.Tensor:
 
 
 class WorldModel(nn.Module):
-    def __init__(self, cfg: Config, actions: int = 10, vec_dim: int = 4):
+    def __init__(self, cfg: Config, actions: int = N_ACTIONS, vec_dim: int = 4):
         super().__init__()
         m, size = cfg.model, cfg.env.bev_size
         self.encoder = Encoder(size, m.cnn_depth, vec_dim, m.vec_units)
@@ -1728,7 +1750,7 @@ def check_finite(losses: dict, where: str) -> None:
 # =====================================================================================================
 
 
-def one_hot_actions(action: torch.Tensor, is_first: torch.Tensor, n: int = 10) -> torch.Tensor:
+def one_hot_actions(action: torch.Tensor, is_first: torch.Tensor, n: int = N_ACTIONS) -> torch.Tensor:
     return F.one_hot(action, n).float() * (~is_first).float().unsqueeze(-1)
 
 
@@ -1738,7 +1760,7 @@ class Agent(nn.Module):
         self.cfg = cfg
         m, tr = cfg.model, cfg.train
         self.wm = WorldModel(cfg)
-        self.actor = Actor(self.wm.feat_dim, m.units, m.layers, 10, m.unimix)
+        self.actor = Actor(self.wm.feat_dim, m.units, m.layers, N_ACTIONS, m.unimix)
         self.critic = mlp(self.wm.feat_dim, m.units, m.layers, m.bins, zero_out=True)
         self.slow_critic = mlp(self.wm.feat_dim, m.units, m.layers, m.bins, zero_out=True)
         self.slow_critic.load_state_dict(self.critic.state_dict())
@@ -1750,7 +1772,7 @@ class Agent(nn.Module):
         self.to(self.device)
         for conv in (self.wm.encoder, self.wm.decoder):  # oneDNN's fast conv layout
             conv.to(memory_format=torch.channels_last)
-        self.twohot = TwoHot(m.bins, device=self.device)
+        self.twohot = TwoHot(m.bins, device=self.device, space=m.twohot)
         self.__dict__["last_imagined"] = None  # (start deter, start stoch, actions) of the last imagination
         wm_params = list(self.wm.parameters())
         if cfg.method_cfg.code_distill:  # the released code's phi head and its calibration, on the deter;
@@ -1794,7 +1816,7 @@ class Agent(nn.Module):
         embed = self.encode(image_input(bev), vec)
         if state is None:
             deter, stoch = self.wm.rssm.initial(n)
-            prev = torch.zeros(n, 10, device=self.device)
+            prev = torch.zeros(n, N_ACTIONS, device=self.device)
         elif np.any(first):  # the initial state costs a prior pass: only on steps where an episode starts
             init_d, init_s = self.wm.rssm.initial(n)
             keep = torch.as_tensor(~np.asarray(first, bool), device=self.device).float().unsqueeze(-1)
@@ -1809,7 +1831,7 @@ class Agent(nn.Module):
         stoch = self.wm.rssm.sample(post)
         logits = self.actor(feat_of(deter, stoch))
         a = logits.argmax(-1) if greedy else sample_index(logits.exp())
-        return a.cpu().numpy(), (deter, stoch, F.one_hot(a, 10).float())
+        return a.cpu().numpy(), (deter, stoch, F.one_hot(a, N_ACTIONS).float())
 
     def policy_step(self, obs: dict, state, greedy: bool = False):
         """act() for one env: obs is one env's dict; state None starts an episode."""
@@ -1884,7 +1906,7 @@ class Agent(nn.Module):
             logp = self.actor(feats[-1])
             a = sample_index(logp.detach().exp())
             with torch.no_grad():
-                deter, prior = self.wm.rssm.img_step(deter, stoch, F.one_hot(a, 10).float())
+                deter, prior = self.wm.rssm.img_step(deter, stoch, F.one_hot(a, N_ACTIONS).float())
                 stoch = self.wm.rssm.sample(prior)
             feats.append(feat_of(deter, stoch))
             acts.append(a)
@@ -2008,7 +2030,7 @@ class Agent(nn.Module):
         with self._autocast():
             s_d, s_p, s_feat = [], [], [feat_of(deter, stoch)]
             t_d, t_p, t_feat = [], [], [feat_of(t_deter, t_stoch)]
-            for a in F.one_hot(acts, 10).float():  # a_t, t = 0..H-1
+            for a in F.one_hot(acts, N_ACTIONS).float():  # a_t, t = 0..H-1
                 # both rollouts share their sampling noise (common random numbers), so the terms measure the
                 # two models' difference, not sampling noise; the released code draws the two independently
                 u = torch.rand(*stoch.shape[:-1], 1, device=self.device)
@@ -2022,7 +2044,7 @@ class Agent(nn.Module):
             s_feat, t_feat = torch.stack(s_feat[:-1]), torch.stack(t_feat[:-1])  # states 0..H-1, as released
             s_reward = self.twohot.decode(self.wm.reward(s_feat))
             with torch.no_grad():
-                t_reward = self.twohot.decode(self.teacher.wm.reward(t_feat))  # the teacher's dense reward x100
+                t_reward = self.teacher.twohot.decode(self.teacher.wm.reward(t_feat))  # the teacher's dense reward x100
                 t_cont = (self.teacher.wm.cont(t_feat).squeeze(-1).float() > 0).float()  # the mode
             pair = {}
             if d.pair:
@@ -2239,6 +2261,10 @@ def aggregate(episodes: list[dict]) -> dict:
         out["terminal_steps"] = len(ended)
         for k in ("terminal_reward_pred", "terminal_reward_seen", "terminal_cont"):
             out[k] = float(np.mean([e[k] for e in ended]))
+        crashes = [e for e in ended if e.get("terminal_crash_seen")]  # ... and on the crashes: did it see them?
+        if crashes:
+            out["crash_steps"] = len(crashes)
+            out["crash_flag_pred"] = float(np.mean([e["terminal_crash_pred"] for e in crashes]))
     return out
 
 
@@ -2254,7 +2280,8 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
     sum_t gamma^t r_t (disc_return); the critic's mean value over the states it acted in (value_mean) against
     the mean discounted return-to-go from them (return_to_go_mean); the reward head's mean prediction on the
     posteriors after the first, the last included (reward_pred), against the mean reward that came with those
-    observations (reward_seen)."""
+    observations (reward_seen); on the step that ended an episode, the reward and continuation heads and the
+    collision flag decoded from the latent (terminal_crash_pred) beside the one observed."""
     queue, out = list(enumerate(jobs)), [None] * len(jobs)
     cur = [None] * len(envs)  # per env: the job's index, last obs, infos, rewards, critic values, reward predictions
     state, first = None, np.zeros(len(envs), bool)
@@ -2279,7 +2306,8 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
                "value_mean": float(v.mean()), "return_to_go_mean": float(to_go.mean()),
                "reward_pred": float(np.mean(c["pred"])), "reward_seen": float(r.mean())}  # pred[t] predicts r[t]
         if c.get("terminal"):  # the step that ended it (a collision, the goal): what imagination must foresee
-            out.update(terminal_reward_pred=c["pred"][-1], terminal_reward_seen=float(r[-1]), terminal_cont=c["cont"])
+            out.update(terminal_reward_pred=c["pred"][-1], terminal_reward_seen=float(r[-1]), terminal_cont=c["cont"],
+                       terminal_crash_pred=c["crash"], terminal_crash_seen=float(c["obs"]["flags"][0]))
         return out
 
     for k in range(len(envs)):
@@ -2312,9 +2340,10 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
                 feat = feat_of(d, z)
                 last = to_env(agent.wm.reward(feat))
                 last_cont = torch.sigmoid(agent.wm.cont(feat).squeeze(-1).float()).cpu().numpy()
+                crash = symexp(agent.decode(feat)[1][:, 0]).cpu().numpy()  # the collision flag the latent carries
             for i, k in enumerate(idx):
                 ends[k]["pred"].append(float(last[i]))
-                ends[k]["cont"] = float(last_cont[i])
+                ends[k]["cont"], ends[k]["crash"] = float(last_cont[i]), float(crash[i])
                 out[ends[k]["job"]] = finish(ends[k])
                 start(k)
     return out
@@ -2353,7 +2382,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     rng, her_rng = np.random.default_rng(cfg.seed), np.random.default_rng(cfg.seed + 7)  # actions, HER goals
     st = {"step": 0, "updates": 0, "episodes": 0, "resets": 0, "credit": 0.0, "wall": 0.0, "finished": False}
     cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
-    command = {"argv": argv if argv is not None else sys.argv, "machine": machine_info(),
+    command = {"argv": argv if argv is not None else sys.argv, "machine": machine_info(), "code": code_version(),
                "precision": precision_info(tr.bf16, cfg.device)}  # argv.json's record of this command
     if ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
@@ -2436,17 +2465,17 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
                 ep_ret[k], first[k] = 0.0, True
                 replay.add_step(obs[k], infos[k], first=True, stream=k)
         if st["step"] < tr.prefill:
-            acts = rng.integers(10, size=tr.envs)
+            acts = rng.integers(N_ACTIONS, size=tr.envs)
         else:
             if prog.phase != "train":
                 prog.start_phase("train", st["step"], st["updates"])
             acts, pstate = agent.act(stack_obs(obs), pstate, first)
         if n_script:  # the scripted driver's actions replace the agent's there (and in its filter's prev action)
-            noise, random_acts = rng.random(n_script) < tr.scripted_eps, rng.integers(10, size=n_script)
+            noise, random_acts = rng.random(n_script) < tr.scripted_eps, rng.integers(N_ACTIONS, size=n_script)
             for k in range(n_script):
                 acts[k] = random_acts[k] if noise[k] else scripted_action(cfg.task, infos[k], cfg.env.lane_width)
             if pstate is not None:
-                pstate = (*pstate[:2], F.one_hot(torch.as_tensor(acts, device=agent.device), 10).float())
+                pstate = (*pstate[:2], F.one_hot(torch.as_tensor(acts, device=agent.device), N_ACTIONS).float())
         before = st["step"]
         for k, env in enumerate(envs[:tr.env_steps - st["step"]]):  # the last round may step fewer envs
             o, r, term, trunc, info = env.step(int(acts[k]))
@@ -2630,7 +2659,7 @@ def open_loop(agent: Agent, episode: dict, context: int = 5, horizon: int = 15) 
     deter, stoch = lat["deter"][:, -1], lat["stoch"][:, -1]
     feats = [feat_of(lat["deter"][0], lat["stoch"][0])]
     for t in range(context, n):
-        deter, prior = agent.wm.rssm.img_step(deter, stoch, F.one_hot(b["action"][:, t], 10).float())
+        deter, prior = agent.wm.rssm.img_step(deter, stoch, F.one_hot(b["action"][:, t], N_ACTIONS).float())
         stoch = agent.wm.rssm.sample(prior)
         feats.append(feat_of(deter, stoch))
     img, _ = agent.decode(torch.cat(feats))
@@ -2786,6 +2815,30 @@ def actor_markdown(valid: list[Path]) -> str:
     uniform = math.log(N_ACTIONS)
     return per_seed_markdown(valid, f"The actor at the end of training, per seed: entropy [nats] (uniform: {uniform:.2f}), "
                              "largest return scale S, sampled success % of each training evaluation", cell)
+
+
+def _num(x: float) -> str:
+    return f"{x:.0f}" if abs(x) >= 10 else f"{x:.2g}"
+
+
+def world_model_markdown(valid: list[Path]) -> str:
+    """What every seed's models know at the end, from its final evaluation's sampled seen episodes (env reward
+    units): on the steps that ended an episode by a crash or the goal, the reward head's mean prediction against
+    the mean reward that came and the continuation head's (0 seen there), and on the crashes the collision flag
+    decoded from the latent (1 observed; records from before it was measured lack it); the critic's V(s0)
+    against the discounted return it should match. A head that never learnt a sparse reward reads an ordinary step's ~0
+    and a continuation near 1 there, and then imagination shows the actor neither the goal nor the crash."""
+    def cell(rd: Path, ev: dict) -> str:
+        a = ev["splits"]["train"]["aggregate"]
+        critic = (f"V(s0) {_num(a['value_t0'])} (G {_num(a['disc_return'])})" if "value_t0" in a else "no critic logged")
+        if "terminal_steps" not in a:
+            return f"no terminal step; {critic}"
+        crash = f", crash flag {a['crash_flag_pred']:.2f} (1)" if "crash_flag_pred" in a else ""
+        return (f"r̂ {_num(a['terminal_reward_pred'])} (r {_num(a['terminal_reward_seen'])}), "
+                f"ĉ {a['terminal_cont']:.3f}{crash}; {critic}")
+    return per_seed_markdown(valid, "What the world model and critic know at the end, per seed (seen routes, sampled): at "
+                             "the terminal steps the reward head r̂ against the reward r that came and the continuation ĉ "
+                             "(0 came); the critic's V(s0) against the discounted return G", cell)
 
 
 def _cell(d: dict | None, key: str, digits: int) -> str:
@@ -2961,7 +3014,7 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     (out / "tables.md").write_text(markdown_tables(summary) + "\n" + seed_markdown(valid) + "\n" + actor_markdown(valid)
-                                   + "\n" + void_markdown(void)
+                                   + "\n" + world_model_markdown(valid) + "\n" + void_markdown(void)
                                    + "\n" + wall_clock_table(*train_wall_clock(runs)))
     plot_report(valid, summary, out)
     plot_headline(summary, out)
@@ -3103,7 +3156,7 @@ def explore(tasks=TASKS, episodes: int = 300, seed: int = 0, **overrides) -> dic
     for task in tasks:
         for split in SPLITS:
             env, rng = make_env(task, split, "sparse", **overrides), np.random.default_rng(seed)
-            eps = [run_episode(env, lambda o, i: int(rng.integers(10)), seed=seed * 1_000_003 + e) for e in range(episodes)]
+            eps = [run_episode(env, lambda o, i: int(rng.integers(N_ACTIONS)), seed=seed * 1_000_003 + e) for e in range(episodes)]
             dist = np.array([sum(i["distance"] for i in ep["infos"][1:]) for ep in eps])
             steps = np.array([len(ep["infos"]) - 1 for ep in eps])
             reasons: dict[str, int] = {}
@@ -3186,7 +3239,7 @@ def bench_env(steps: int = 2000, repeats: int = 3, size: int = 64) -> dict:
         "policy_frequency": 10, "simulation_frequency": 20})
     envs = {"lane": make_env("lane", bev_size=size), "overtake": make_env("overtake", bev_size=size),
             "racetrack-v0+GrayscaleObservation": ref}
-    acts = {"lane": lambda r: int(r.integers(10)), "overtake": lambda r: int(r.integers(10)),
+    acts = {"lane": lambda r: int(r.integers(N_ACTIONS)), "overtake": lambda r: int(r.integers(N_ACTIONS)),
             "racetrack-v0+GrayscaleObservation": lambda r: ref.action_space.sample()}
     times: dict[str, list[float]] = {k: [] for k in envs}
     for rep in range(repeats):
@@ -3225,7 +3278,7 @@ def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None
     rng = np.random.default_rng(0)
     n = min(tr.replay_capacity, 2000)
     for i in range(n):  # real frames, then repeated to fill (and touch) the whole ring
-        a = int(rng.integers(10)) if i % 3 else 7
+        a = int(rng.integers(N_ACTIONS)) if i % 3 else 7
         obs, r, term, trunc, info = env.step(a)
         replay.add_step(obs, info, a, r, terminal=term)
         if term or trunc:
@@ -3355,6 +3408,20 @@ def machine_info() -> dict:
             "date": time.strftime("%Y-%m-%d")}
 
 
+def code_version() -> dict:
+    """The git commit of the kit that ran and whether rpwd.py or configs.yaml differed from it, so a record
+    names the code behind its numbers; commit None outside a git checkout."""
+    def git(*args):
+        r = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True)
+        return r.stdout.strip() if r.returncode == 0 else None
+    try:
+        commit = git("rev-parse", "HEAD")
+        changed = git("status", "--porcelain", "--", "rpwd.py", "configs.yaml") if commit else None
+    except OSError:  # no git on this machine
+        commit, changed = None, None
+    return {"commit": commit, "modified": bool(changed)}
+
+
 def run_notebook(path: str | Path = ROOT / "tutorial.ipynb", timeout: int = 7200) -> Path:
     """Execute the tutorial top to bottom at the cpu preset and write its outputs into the file, so a
     reader sees the plots without running anything. Runs under runs/ are reused; missing ones train."""
@@ -3458,7 +3525,9 @@ def main(argv=None) -> int:
                       f"; reward head {agg['reward_pred']:.4g} against {agg['reward_seen']:.4g} a step"
                       + (f"; on the {agg['terminal_steps']} terminal steps reward head {agg['terminal_reward_pred']:.4g}"
                          f" against {agg['terminal_reward_seen']:.4g}, continuation {agg['terminal_cont']:.3g} (0 seen)"
-                         if "terminal_steps" in agg else ""))
+                         if "terminal_steps" in agg else "")
+                      + (f"; on the {agg['crash_steps']} crashes the latent's collision flag {agg['crash_flag_pred']:.3g}"
+                         " (1 seen)" if "crash_steps" in agg else ""))
             if args.video:
                 print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
             print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")

@@ -4,6 +4,7 @@ Run: python -m pytest -q test_rpwd.py
 """
 import json
 import math
+import re
 import shutil
 import subprocess
 import sys
@@ -512,14 +513,29 @@ def smoke_cfg(tmp_path=None, method="dense", task="lane", **sets):
     return cfg
 
 
-def test_symlog_and_two_hot_round_trip():
+@pytest.mark.parametrize("space", rpwd.TWOHOT_SPACES)
+def test_symlog_and_two_hot_round_trip(space):
     x = torch.tensor([-12345.0, -3.0, 0.0, 0.5, 7.0, 1e4])
     assert torch.allclose(rpwd.symexp(rpwd.symlog(x)), x, rtol=1e-5)
-    th = rpwd.TwoHot(255)
+    th = rpwd.TwoHot(255, space=space)
     enc = th.encode(x)
     assert torch.allclose(enc.sum(-1), torch.ones(6)) and (enc > 0).sum(-1).max() <= 2
     assert torch.allclose(th.decode(torch.log(enc + 1e-12)), x, rtol=1e-3, atol=1e-3)
     assert torch.isclose(th.loss(torch.log(enc + 1e-12), x), -(enc * torch.log(enc + 1e-12)).sum(-1)).all()
+
+
+def test_two_hot_spaces_read_an_unsure_head_differently():
+    """1% of the mass on a sparse +200: the symexp heads predict its expectation, 2.0; the symlog heads
+    symexp(0.01 * symlog 200) = 0.054. A uniform (zero-initialised) head predicts 0 in both, exactly in symexp
+    space, whose bins reach +-4.9e8."""
+    for space, want in (("symlog", math.expm1(0.01 * math.log1p(200.0))), ("symexp", 2.0)):
+        th = rpwd.TwoHot(255, space=space)
+        p = 0.99 * th.encode(torch.tensor(0.0)) + 0.01 * th.encode(torch.tensor(200.0))
+        assert th.decode(torch.log(p)).item() == pytest.approx(want, rel=1e-4), space
+        assert th.decode(torch.zeros(4, 255)).abs().max() < 1e-6
+    assert rpwd.TwoHot(255, space="symexp").decode(torch.zeros(4, 255)).abs().max() == 0.0
+    with pytest.raises(rpwd.RpwdError, match="model.twohot"):
+        rpwd.TwoHot(255, space="linear")
 
 
 def test_lambda_return_by_hand():
@@ -900,6 +916,11 @@ def test_report_aggregates_across_seeds(tmp_path):
     with open(runs / "lane" / "sparse" / "seed0" / "metrics.jsonl", "a") as f:  # two updates' actor logs
         f.write("\n" + "\n".join(json.dumps({"step": s, "ac/entropy": e, "ac/return_scale": r})
                                    for s, e, r in ((150, 2.2, 1.0), (200, 1.8, 3.5))))
+    ev_path = runs / "lane" / "sparse" / "seed0" / "eval.json"  # the models' calibration on its seen episodes
+    ev = json.loads(ev_path.read_text())
+    ev["splits"]["train"]["aggregate"].update(value_t0=0.31, disc_return=122.4, terminal_steps=4, terminal_reward_pred=0.0123,
+                                              terminal_reward_seen=200.0, terminal_cont=0.9981, crash_flag_pred=0.013)
+    ev_path.write_text(json.dumps(ev))
     _fake_run(runs, "lane", "sparse_d", 2, 0.0, 0.0, train_success=(0.0, 0.0))  # never met its goal: void
     _fake_run(runs, "lane", "dense", 0, 0.0, 0.0, train_success=(0.0, 0.0))  # a dense run is never void
     summary = rpwd.report(runs, tmp_path / "results")
@@ -916,6 +937,9 @@ def test_report_aggregates_across_seeds(tmp_path):
     assert "entropy [nats] (uniform: 2.30)" in md
     assert "| lane | Sparse | 2.00, S ≤ 3.50; evaluations 5, 10 |" in md
     assert "| lane | Sparse + D (ours) | no update logged; evaluations 40, 80 | no update logged; evaluations 50, 100 |" in md
+    # what the models know at the end: the terminal steps' reward and continuation heads, the critic against G
+    assert "| lane | Sparse | r̂ 0.012 (r 200), ĉ 0.998, crash flag 0.01 (1); V(s0) 0.31 (G 122) |" in md
+    assert "| lane | Dense | no terminal step; no critic logged | – |" in md
     assert (tmp_path / "results" / "curves_lane.png").exists() and (tmp_path / "results" / "bars_lane.png").exists()
     assert (tmp_path / "results" / "headline.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "results" / "summary.json").read_text())
@@ -967,6 +991,10 @@ def test_teacher_smoke_leaves_a_self_describing_run(smoke_teacher):
     assert rows and all("step" in r for r in rows) and any("eval/success" in r for r in rows)
     ck = torch.load(rd / "checkpoint.pt", map_location="cpu", weights_only=True)
     assert ck["state"]["finished"] and ck["state"]["step"] == 300
+    code = json.loads((rd / "argv.json").read_text())["code"]  # the commit behind the numbers
+    assert isinstance(code["modified"], bool)
+    if (Path(rpwd.__file__).parent / ".git").exists():
+        assert re.fullmatch("[0-9a-f]{40}", code["commit"])
     r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(smoke_teacher))
     assert r.returncode == 0 and "already finished" in r.stdout  # a finished run is not retrained
 
@@ -1189,6 +1217,7 @@ def test_evaluation_reports_the_models_along_the_episode():
     with torch.no_grad():
         preds.append(float(agent.twohot.decode(agent.wm.reward(rpwd.feat_of(d, z)))[0]) / cfg.train.reward_scale)
         cont = float(torch.sigmoid(agent.wm.cont(rpwd.feat_of(d, z)))[0])
+        crash = float(rpwd.symexp(agent.decode(rpwd.feat_of(d, z))[1][0, 0]))  # the latent's collision flag
     assert len(rewards) > 2 and len(preds) == len(rewards)
     assert term and not trunc  # it ended on a terminal step (the kerb): the heads' calibration there is reported
     assert ep["terminal_reward_pred"] == pytest.approx(preds[-1], rel=1e-5)
@@ -1201,6 +1230,9 @@ def test_evaluation_reports_the_models_along_the_episode():
     agg = rpwd.aggregate([{**rpwd.episode_metrics(ep["infos"]), **ep}])
     assert agg["reward_pred"] == ep["reward_pred"] and agg["return_to_go_mean"] == ep["return_to_go_mean"]
     assert agg["terminal_steps"] == 1 and agg["terminal_cont"] == ep["terminal_cont"]
+    assert obs["flags"][0] == 1.0 and ep["terminal_crash_seen"] == 1.0  # a crash: the latent's flag is reported
+    assert ep["terminal_crash_pred"] == pytest.approx(crash, rel=1e-5, abs=1e-7)
+    assert agg["crash_steps"] == 1 and agg["crash_flag_pred"] == ep["terminal_crash_pred"]
     cut = {k: v for k, v in ep.items() if not k.startswith("terminal_")}  # an episode the time limit ended
     assert "terminal_steps" not in rpwd.aggregate([{**rpwd.episode_metrics(ep["infos"]), **cut}])
 
