@@ -3043,8 +3043,8 @@ def matrix_plan(seeds=(0, 1, 2), tasks=TASKS, methods=None) -> list[tuple[str, s
 
 
 def matrix_job(preset: str, task: str, method: str, seed: int, out: str = "runs", overrides: list | None = None) -> Path:
-    """One cell of the matrix: train (resuming, or skipping a finished run), then evaluate unless eval.json
-    is newer than the checkpoint."""
+    """One cell of the matrix: train (resuming, or skipping a finished run), then evaluate and plot its
+    curves (as --stage eval does) unless eval.json is newer than the checkpoint."""
     cfg = load_config(preset, task, method, merge({"seed": seed, "out": out}, parse_sets(overrides)))
     stage = ["--stage", "teacher"] if method == "dense" else ["--stage", "student", "--method", method]
     argv = ["rpwd.py", *stage, "--task", task, "--preset", preset, "--seed", str(seed), "--out", str(out)]
@@ -3052,6 +3052,7 @@ def matrix_job(preset: str, task: str, method: str, seed: int, out: str = "runs"
     ev = rd / "eval.json"
     if not ev.exists() or ev.stat().st_mtime < (rd / "checkpoint.pt").stat().st_mtime:
         evaluate(rd)
+        plot_run(rd)
         print(f"evaluated {rd}")
     return rd
 

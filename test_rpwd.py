@@ -1244,6 +1244,7 @@ def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
     rpwd.matrix("smoke", seeds=[0], tasks=["lane"], out=str(tmp_path / "runs"), results=str(tmp_path / "res"), overrides=sets)
     cks = sorted((tmp_path / "runs").glob("*/*/seed0/checkpoint.pt"))
     assert [p.parent.parent.name for p in cks] == ["dense", "sparse"]
+    assert all((p.parent / "curves.png").exists() for p in cks)  # each cell's record as --stage eval leaves it
     mtimes = [p.stat().st_mtime for p in cks]
     summary = rpwd.matrix("smoke", seeds=[0], tasks=["lane"], out=str(tmp_path / "runs"), results=str(tmp_path / "res"),
                           overrides=sets)
