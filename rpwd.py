@@ -2340,7 +2340,8 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
                 feat = feat_of(d, z)
                 last = to_env(agent.wm.reward(feat))
                 last_cont = torch.sigmoid(agent.wm.cont(feat).squeeze(-1).float()).cpu().numpy()
-                crash = symexp(agent.decode(feat)[1][:, 0]).cpu().numpy()  # the collision flag the latent carries
+                # the collision flag the latent carries: the decoder's vector head only (its image would be thrown away)
+                crash = symexp(agent.wm.decoder.vec(feat)[:, 0].float()).cpu().numpy()
             for i, k in enumerate(idx):
                 ends[k]["pred"].append(float(last[i]))
                 ends[k]["cont"], ends[k]["crash"] = float(last_cont[i]), float(crash[i])
