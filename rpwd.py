@@ -3256,6 +3256,24 @@ def bench_env(steps: int = 2000, repeats: int = 3, size: int = 64) -> dict:
             "reference_config": "racetrack-v0, GrayscaleObservation, policy 10 Hz, simulation 20 Hz (2 substeps, as rpwd)"}
 
 
+def update_gflop(agent: "Agent", seq: dict) -> float:
+    """GFLOP of one full update (matmuls and convolutions, forward and backward; torch's own counter), so a
+    time can be read against the work done: two agents at the same sizes need not do the same work."""
+    from torch.utils.flop_counter import FlopCounterMode
+    counter = FlopCounterMode(display=False)
+    with counter:
+        agent.update(seq)
+    return counter.get_total_flops() / 1e9
+
+
+def bench_matmul(n: int = 2048, repeats: int = 5) -> dict:
+    """GFLOP/s of one large fp32 matmul at the torch threads set now: the CPU's ceiling for the dense work
+    that an update is made of, so an update's GFLOP/s says how much of the machine it uses."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    t = _median_time(lambda: a @ b, repeats)
+    return {"n": n, "threads": torch.get_num_threads(), "gflop_per_s": round(2 * n ** 3 / t / 1e9, 1)}
+
+
 def _median_time(fn, repeats: int) -> float:
     fn()  # warm-up
     ts = []
@@ -3307,6 +3325,7 @@ def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None
 
     t_wm, t_im, t_ac = (_median_time(f, repeats) for f in (wm_update, imagine, ac_update))
     t_full = _median_time(lambda: agent.update(seq), repeats)
+    gflop = update_gflop(agent, seq)
     steps = tr.batch_size * tr.seq_len
     return {"preset": preset, "overrides": overrides or [], "batch": f"{tr.batch_size}x{tr.seq_len}",
             "bev_size": cfg.env.bev_size, "deter": cfg.model.deter, "stoch": f"{cfg.model.stoch}x{cfg.model.classes}",
@@ -3315,6 +3334,7 @@ def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None
             "replay_capacity": tr.replay_capacity, "wm_updates_per_s": round(1 / t_wm, 3),
             "imagine_per_s": round(1 / t_im, 3), "imagined_states_per_s": round(n_start * tr.horizon / t_im, 1),
             "ac_updates_per_s": round(1 / t_ac, 3), "full_update_s": round(t_full, 4),
+            "update_gflop": round(gflop, 3), "update_gflop_per_s": round(gflop / t_full, 1),
             "replayed_steps_per_s": round(steps / t_full, 1),
             "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)}
 
@@ -3388,13 +3408,16 @@ def bench_markdown(result: dict) -> str:
             "| envs | ms per env step | env steps / s |", "|---|---|---|"]
     out += [f"| {c['envs']} | {c['ms_per_env_step']} | {c['env_steps_per_s']} |" for c in result["collect"]]
     out += ["", "Agent (one process per row; replay filled to capacity; median of 3):\n",
-            "| sizes | batch | bf16 setting -> ran | full update s | wm upd/s | imagination/s | ac upd/s | peak RSS GB |",
-            "|---|---|---|---|---|---|---|---|"]
+            "| sizes | batch | bf16 setting -> ran | full update s | GFLOP / update | GFLOP/s | wm upd/s | imagination/s "
+            "| ac upd/s | peak RSS GB |", "|---|---|---|---|---|---|---|---|---|---|"]
     for a in result["agent"]:
         sizes = "reference" if any("seq_len=32" in o for o in a["overrides"]) else a["preset"]
         out.append(f"| {sizes} | {a['batch']} | {a['bf16_setting']} -> {'bf16' if a['bf16'] else 'fp32'} | "
-                   f"{a['full_update_s']} | {a['wm_updates_per_s']} | {a['imagine_per_s']} | {a['ac_updates_per_s']} | "
-                   f"{a['peak_rss_gb']} |")
+                   f"{a['full_update_s']} | {a['update_gflop']} | {a['update_gflop_per_s']} | {a['wm_updates_per_s']} | "
+                   f"{a['imagine_per_s']} | {a['ac_updates_per_s']} | {a['peak_rss_gb']} |")
+    mm = result["matmul"]
+    out += ["", f"This CPU's fp32 ceiling: one {mm['n']}x{mm['n']} matmul runs at {mm['gflop_per_s']} GFLOP/s with "
+            f"{mm['threads']} threads; an update's GFLOP/s against it is the share of the machine the update uses."]
     return "\n".join(out) + "\n"
 
 
@@ -3570,7 +3593,7 @@ def main(argv=None) -> int:
             result = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(),
                       "precision": precision_info(cfg.train.bf16, cfg.device),
                       "env": bench_env(size=cfg.env.bev_size), "collect": bench_collect(args.preset),
-                      "agent": bench_agent(args.preset)}
+                      "agent": bench_agent(args.preset), "matmul": bench_matmul()}
             path = resolve(cfg.out) / "bench" / "bench.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(result, indent=2))

@@ -486,11 +486,14 @@ def test_cli_render_and_bench(tmp_path):
     result = {"command": "python rpwd.py --stage bench", "machine": rpwd.machine_info(),
               "precision": rpwd.precision_info("auto"), "env": out,
               "collect": rpwd.bench_collect("smoke", n_envs=(1, 2), rounds=3),
-              "agent": [rpwd.bench_agent_one("smoke", repeats=1)]}
+              "agent": [rpwd.bench_agent_one("smoke", repeats=1)], "matmul": rpwd.bench_matmul(256, 1)}
     md = rpwd.bench_markdown(result)
     ran = "bf16" if rpwd.use_bf16("auto") else "fp32"
     assert f"runs **{ran}** here" in md and rpwd.machine_info()["cpu_model"] in md
-    assert f"| smoke | 4x8 | auto -> {ran} | {result['agent'][0]['full_update_s']} |" in md
+    a = result["agent"][0]
+    assert f"| smoke | 4x8 | auto -> {ran} | {a['full_update_s']} | {a['update_gflop']} | {a['update_gflop_per_s']} |" in md
+    assert a["update_gflop"] > 0 and result["matmul"]["gflop_per_s"] > 0
+    assert f"one 256x256 matmul runs at {result['matmul']['gflop_per_s']} GFLOP/s" in md
     assert "| 2 | " in md and "| lane | " in md
 
 
@@ -648,6 +651,21 @@ def _batch(cfg, B=4, T=8, seed=0):
             obs, info = env.reset()
             first = True
     return replay.sample(B, T)[0], replay
+
+
+def test_update_gflop_counts_the_update_s_work():
+    """The bench's GFLOP per update: every matmul and convolution of an update works on rows of the batch, so
+    doubling B doubles the count exactly; and it holds at least the encoder's convolutions, forward, by hand."""
+    cfg = smoke_cfg()
+    torch.manual_seed(0)
+    g = {B: rpwd.update_gflop(rpwd.Agent(cfg), _batch(cfg, B=B)[0]) for B in (4, 8)}
+    assert g[8] == pytest.approx(2 * g[4], rel=1e-9)
+    n, res, c_in, enc = 4 * cfg.train.seq_len, cfg.env.bev_size, 3, 0
+    for c_out in rpwd._conv_stack(cfg.env.bev_size, cfg.model.cnn_depth):  # 4x4 kernels, stride 2
+        res //= 2
+        enc += 2 * n * res * res * c_out * c_in * 16
+        c_in = c_out
+    assert enc / 1e9 < g[4] < 100 * enc / 1e9
 
 
 def test_world_model_loss_falls_on_a_fixed_batch():
