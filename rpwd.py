@@ -1712,9 +1712,10 @@ def pair_target(t_reward: torch.Tensor, t_cont: torch.Tensor, phi_next: torch.Te
     frozen teacher under the same actions: d_T = sum_k gamma^k prod_{m<=k} c_{t+m} (alpha_r |r^i_{t+k} -
     r^j_{t+k}| + gamma |phi(h^i_{t+k+1}) - phi(h^j_{t+k+1})|). t_reward, t_cont: (H, N); phi_next: (H, N, P)."""
     terms, conts = [], []
+    r_j, phi_j = t_reward[:, perm], phi_next[:, perm]  # the partners j = perm(i), gathered once for all k
     for k in range(steps):
-        d_r = (shift_back(t_reward, k) - shift_back(t_reward[:, perm], k)).abs()
-        d_phi = (shift_back(phi_next, k) - shift_back(phi_next[:, perm], k)).norm(dim=-1)
+        d_r = (shift_back(t_reward, k) - shift_back(r_j, k)).abs()
+        d_phi = (shift_back(phi_next, k) - shift_back(phi_j, k)).norm(dim=-1)
         terms.append(gamma ** k * (alpha_r * d_r + gamma * d_phi))
         conts.append(shift_back(t_cont, k))
     mask = torch.cumprod(torch.stack(conts), 0)  # (K, H, N): the window stops at the teacher's first terminal

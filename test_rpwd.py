@@ -1713,6 +1713,27 @@ def test_code_distill_terms_vanish_for_the_teachers_weights():
     assert all(float(v) == 0.0 for v in zero.values())
 
 
+def test_pair_target_is_the_released_multi_step_bisimulation_target():
+    """pair_target against its formula written as loops: d_T(i, t) = sum_k gamma^k prod_{m<=k} c^i_{t+m}
+    (alpha_r |r^i_{t+k} - r^j_{t+k}| + gamma |phi^i_{t+k} - phi^j_{t+k}|), j = perm(i), zero past the horizon."""
+    g = torch.Generator().manual_seed(0)
+    H, N, P, K, gamma, alpha = 5, 4, 3, 3, 0.9, 1.3
+    r, phi = torch.randn(H, N, generator=g), torch.randn(H, N, P, generator=g)
+    c = (torch.rand(H, N, generator=g) > 0.3).float()
+    perm = torch.tensor([2, 0, 3, 1])
+    want = torch.zeros(H, N)
+    for t in range(H):
+        for i in range(N):
+            j, alive = int(perm[i]), 1.0
+            for k in range(K):
+                if t + k >= H:
+                    break
+                alive *= float(c[t + k, i])
+                want[t, i] += gamma ** k * alive * (alpha * abs(r[t + k, i] - r[t + k, j])
+                                                    + gamma * (phi[t + k, i] - phi[t + k, j]).norm())
+    assert torch.allclose(rpwd.pair_target(r, c, phi, perm, K, gamma, alpha), want, atol=1e-5)
+
+
 def test_code_distill_no_gradient_reaches_the_teacher_or_the_actor():
     teacher, student, b, t_lat = _code_setup(False)
     with torch.no_grad():  # a teacher reward head that predicts something, so the reward term has a gradient
