@@ -3257,13 +3257,13 @@ def bench_env(steps: int = 2000, repeats: int = 3, size: int = 64) -> dict:
             "reference_config": "racetrack-v0, GrayscaleObservation, policy 10 Hz, simulation 20 Hz (2 substeps, as rpwd)"}
 
 
-def update_gflop(agent: "Agent", seq: dict) -> float:
-    """GFLOP of one full update (matmuls and convolutions, forward and backward; torch's own counter), so a
+def count_gflop(fn) -> float:
+    """GFLOP of one call of fn (its matmuls and convolutions, forward and backward; torch's own counter), so a
     time can be read against the work done: two agents at the same sizes need not do the same work."""
     from torch.utils.flop_counter import FlopCounterMode
     counter = FlopCounterMode(display=False)
     with counter:
-        agent.update(seq)
+        fn()
     return counter.get_total_flops() / 1e9
 
 
@@ -3326,7 +3326,7 @@ def bench_agent_one(preset: str, repeats: int = 3, overrides: list | None = None
 
     t_wm, t_im, t_ac = (_median_time(f, repeats) for f in (wm_update, imagine, ac_update))
     t_full = _median_time(lambda: agent.update(seq), repeats)
-    gflop = update_gflop(agent, seq)
+    gflop = count_gflop(lambda: agent.update(seq))  # one more update, untimed
     steps = tr.batch_size * tr.seq_len
     return {"preset": preset, "overrides": overrides or [], "batch": f"{tr.batch_size}x{tr.seq_len}",
             "bev_size": cfg.env.bev_size, "deter": cfg.model.deter, "stoch": f"{cfg.model.stoch}x{cfg.model.classes}",

@@ -653,12 +653,13 @@ def _batch(cfg, B=4, T=8, seed=0):
     return replay.sample(B, T)[0], replay
 
 
-def test_update_gflop_counts_the_update_s_work():
+def test_count_gflop_counts_an_updates_work():
     """The bench's GFLOP per update: every matmul and convolution of an update works on rows of the batch, so
     doubling B doubles the count exactly; and it holds at least the encoder's convolutions, forward, by hand."""
     cfg = smoke_cfg()
     torch.manual_seed(0)
-    g = {B: rpwd.update_gflop(rpwd.Agent(cfg), _batch(cfg, B=B)[0]) for B in (4, 8)}
+    agents = {B: (rpwd.Agent(cfg), _batch(cfg, B=B)[0]) for B in (4, 8)}
+    g = {B: rpwd.count_gflop(lambda: agent.update(seq)) for B, (agent, seq) in agents.items()}
     assert g[8] == pytest.approx(2 * g[4], rel=1e-9)
     n, res, c_in, enc = 4 * cfg.train.seq_len, cfg.env.bev_size, 3, 0
     for c_out in rpwd._conv_stack(cfg.env.bev_size, cfg.model.cnn_depth):  # 4x4 kernels, stride 2

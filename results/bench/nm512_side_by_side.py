@@ -7,7 +7,7 @@ peer out yourself at the commit the rows name and point NM512_DIR at it.
     NM512_DIR=/tmp/nm512 python results/bench/nm512_side_by_side.py all 5 > side_by_side.json
 
 It needs nothing beyond requirements.txt: the peer's tensorboard import is stubbed (no logging happens here).
-Each row also counts its GFLOP per update (torch's FlopCounterMode over one more, untimed update): the two agents at
+Each row also counts its GFLOP per update (rpwd.count_gflop, torch's FlopCounterMode, over one more untimed update): the two agents at
 the same sizes do different amounts of work, and a time per update read against it, and against one 2048x2048 fp32
 matmul's GFLOP/s (the CPU's ceiling), says whether a row is slow because it does more or because it runs worse."""
 import json, os, subprocess, sys, time, statistics
@@ -62,10 +62,7 @@ def nm512_once(repeats=3):
     ts = []
     for _ in range(repeats):
         t = time.perf_counter(); step(); ts.append(time.perf_counter() - t)
-    from torch.utils.flop_counter import FlopCounterMode  # the work of one more update, untimed
-    counter = FlopCounterMode(display=False)
-    with counter: step()
-    return [statistics.median(ts), counter.get_total_flops() / 1e9]
+    return [statistics.median(ts), rpwd.count_gflop(step)]  # the work of one more update, untimed, as rpwd's row
 
 def rpwd_once(repeats=3):
     sys.path.insert(0, KIT)
