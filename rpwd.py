@@ -227,6 +227,11 @@ class TrainConfig:
     wm_eps: float = 1e-8
     wm_clip: float = 1000.0
     ac_lr: float = 3e-5
+    # > 0: the actor's learning rate moves linearly from ac_lr (end of prefill) to this (env_steps), for a policy
+    # that still swings late in a run; 0 keeps ac_lr throughout (the paper's). On the cpu preset's overtake
+    # teacher (3e-4 -> 3e-5) no seed overtook and two rammed: the preset's teachers learn to pass only in their
+    # last 5 000 env steps, when this rate is already low (results/measured.md)
+    ac_lr_end: float = 0.0
     ac_eps: float = 1e-5
     ac_clip: float = 100.0
     entropy: float = 3e-4
@@ -1751,6 +1756,15 @@ def check_finite(losses: dict, where: str) -> None:
 # =====================================================================================================
 
 
+def actor_lr(tr: TrainConfig, step: int) -> float:
+    """The actor's learning rate at env step `step`: ac_lr, or with ac_lr_end > 0 linear from ac_lr at the end of
+    prefill to ac_lr_end at env_steps. A function of the step alone, so a resumed run continues the schedule."""
+    if tr.ac_lr_end <= 0:
+        return tr.ac_lr
+    frac = min(1.0, max(0.0, (step - tr.prefill) / max(1, tr.env_steps - tr.prefill)))
+    return tr.ac_lr + frac * (tr.ac_lr_end - tr.ac_lr)
+
+
 def one_hot_actions(action: torch.Tensor, is_first: torch.Tensor, n: int = N_ACTIONS) -> torch.Tensor:
     return F.one_hot(action, n).float() * (~is_first).float().unsqueeze(-1)
 
@@ -2498,9 +2512,13 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
                                             cfg.her.min_goal_dist, cfg.her.mask_after_success)
                 weights = np.repeat(weights, k_plus_1)
             events = batch_events(seq)
+            lr = actor_lr(tr, st["step"])
+            for g in agent.opt_actor.param_groups:
+                g["lr"] = lr
             logs, seq_loss = agent.update(seq, weights if tr.prioritized else None,
                                           where=f"update {st['updates'] + 1} of {ckpt_path.parent}")
             logs.update(events)
+            logs["ac/lr"] = lr
             if mc.her:
                 logs["her/used"] = used  # copies not masked out by her.min_goal_dist
                 logs["her/free"] = free  # of those, relabelled successes a car standing still would also get
@@ -2668,13 +2686,19 @@ def open_loop(agent: Agent, episode: dict, context: int = 5, horizon: int = 15) 
     return {"real": seq["bev"][0].transpose(0, 2, 3, 1), "recon": image_output(img), "context": context}
 
 
+def metrics_rows(run_dir: str | Path, key: str | None = None) -> list[dict]:
+    """A run's metrics.jsonl rows, or only those that log `key` (e.g. "eval/success", "train/success")."""
+    rows = [json.loads(l) for l in (resolve(run_dir) / "metrics.jsonl").read_text().splitlines() if l]
+    return rows if key is None else [r for r in rows if key in r]
+
+
 def plot_run(run_dir: str | Path) -> Path:
     """run_dir/curves.png: eval success and episode return against env steps and wall clock."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     rd = resolve(run_dir)
-    rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines() if l]
+    rows = metrics_rows(rd)
     ev = [r for r in rows if "eval/success" in r]
     tr = [r for r in rows if "train/return" in r]
     dist = [r for r in rows if "distill/post_deter" in r]
@@ -2712,7 +2736,7 @@ def mean_std(xs) -> dict:
 
 def train_windows(run_dir: Path) -> list[dict]:
     """The metrics.jsonl rows that log a training window (train/success over the last 20 episodes)."""
-    return [json.loads(l) for l in (run_dir / "metrics.jsonl").read_text().splitlines() if '"train/success"' in l]
+    return metrics_rows(run_dir, "train/success")
 
 
 def void_reason(run_dir: str | Path) -> str | None:
@@ -2806,7 +2830,7 @@ def actor_markdown(valid: list[Path]) -> str:
     its floor) they go in unnormalised, and a near-uniform actor's success rests on small logit margins that any
     update can move."""
     def cell(rd: Path, ev: dict) -> str:
-        rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
+        rows = metrics_rows(rd)
         ac = [r for r in rows if "ac/entropy" in r]
         evals = ", ".join(f"{r['eval/success']:.0f}" for r in rows if "eval/success" in r) or "none"
         if not ac:
@@ -2900,7 +2924,7 @@ def train_wall_clock(runs: str | Path) -> tuple[dict, dict]:
     machines: dict = {}
     order = {m: i for i, m in enumerate(METHOD_NAMES)}
     for ev in sorted(resolve(runs).glob("*/*/seed*/eval.json"), key=lambda p: (p.parts[-4], order.get(p.parts[-3], 99), p)):
-        rows = [json.loads(l) for l in (ev.parent / "metrics.jsonl").read_text().splitlines() if '"wall_s"' in l]
+        rows = metrics_rows(ev.parent, "wall_s")
         if rows:
             task, method, seed = ev.parts[-4], ev.parts[-3], ev.parts[-2]
             wall.setdefault(task, {}).setdefault(method, {})[seed] = max(r["wall_s"] for r in rows)
@@ -2935,10 +2959,8 @@ def plot_report(valid: list[Path], summary: dict, out: Path) -> list[Path]:
     for task in summary:
         fig, ax = plt.subplots(figsize=(6, 3.5))
         for method in summary[task]:
-            curves = []
-            for mpath in (rd / "metrics.jsonl" for rd in valid if rd.parts[-3:-1] == (task, method)):
-                rows = [json.loads(l) for l in mpath.read_text().splitlines() if '"eval/success"' in l]
-                curves.append({r["step"]: r["eval/success"] for r in rows})
+            curves = [{r["step"]: r["eval/success"] for r in metrics_rows(rd, "eval/success")}
+                      for rd in valid if rd.parts[-3:-1] == (task, method)]
             steps = sorted(set.intersection(*[set(c) for c in curves])) if curves else []
             if not steps:
                 continue

@@ -988,7 +988,7 @@ def test_same_seed_same_first_losses(tmp_path):
     for name in ("a", "b"):
         cfg = smoke_cfg(tmp_path / name, train__env_steps=200, train__log_every=200, train__eval_every=10_000)
         rd = rpwd.train(cfg)
-        rows.append([json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()])
+        rows.append(rpwd.metrics_rows(rd))
     strip = lambda r: {k: v for k, v in r.items() if k != "wall_s"}
     assert [strip(r) for r in rows[0]] == [strip(r) for r in rows[1]]
     assert any("wm/image" in r for r in rows[0])
@@ -1006,7 +1006,7 @@ def test_teacher_smoke_leaves_a_self_describing_run(smoke_teacher):
     rd = smoke_teacher / "lane" / "dense" / "seed0"
     for f in ("config.yaml", "argv.json", "metrics.jsonl", "checkpoint.pt"):
         assert (rd / f).exists(), f
-    rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
+    rows = rpwd.metrics_rows(rd)
     assert rows and all("step" in r for r in rows) and any("eval/success" in r for r in rows)
     ck = torch.load(rd / "checkpoint.pt", map_location="cpu", weights_only=True)
     assert ck["state"]["finished"] and ck["state"]["step"] == 300
@@ -1023,7 +1023,7 @@ def test_every_student_method_runs(smoke_teacher, method):
     r = cli("--stage", "student", "--method", method, "--preset", "smoke", "--out", str(smoke_teacher))
     assert r.returncode == 0, r.stderr[-2000:]
     rd = smoke_teacher / "lane" / method / "seed0"
-    rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
+    rows = rpwd.metrics_rows(rd)
     logged = set().union(*rows)
     if rpwd.METHODS[method].distill:
         assert {"distill/post_deter", "distill/post_stoch", "distill/prior_deter", "distill/prior_stoch"} <= logged
@@ -1277,7 +1277,7 @@ def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
 
 
 def _losses(rd):
-    rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines() if l]
+    rows = rpwd.metrics_rows(rd)
     return [{k: v for k, v in r.items() if k.startswith(("wm/", "ac/"))} for r in rows]
 
 
@@ -1624,7 +1624,7 @@ def test_batched_collection_fills_one_well_formed_stream_per_env(tmp_path):
         ck = rpwd.load_checkpoint(rd / "checkpoint.pt")
         replay = rpwd.Replay(cfg.train.replay_capacity, (3, 64, 64), 0, streams=3)
         replay.load_state_dict(ck["replay"])
-        rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
+        rows = rpwd.metrics_rows(rd)
         runs.append((replay, [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]))
     replay = runs[0][0]
     assert ck["state"]["step"] == 360 and sum(replay.sizes) >= 360 + 3
@@ -1665,6 +1665,23 @@ def test_scripted_envs_drive_only_the_teachers_first_envs(tmp_path, monkeypatch)
             assert not calls and all((a != 3).any() for a in acts)
     with pytest.raises(rpwd.RpwdError, match="train.scripted_envs"):
         rpwd.load_config("smoke", "lane", "dense", {"train": {"envs": 2, "scripted_envs": 2}})
+
+
+def test_actor_lr_schedule_is_linear_in_env_steps_and_reaches_the_optimiser(tmp_path):
+    tr = rpwd.TrainConfig(env_steps=1100, prefill=100, ac_lr=3e-4)
+    assert rpwd.actor_lr(tr, 0) == rpwd.actor_lr(tr, 5000) == 3e-4  # ac_lr_end 0: constant, the paper's
+    tr.ac_lr_end = 3e-5
+    assert rpwd.actor_lr(tr, 50) == rpwd.actor_lr(tr, 100) == 3e-4  # flat through prefill
+    assert rpwd.actor_lr(tr, 600) == pytest.approx(1.65e-4) and rpwd.actor_lr(tr, 1100) == pytest.approx(3e-5)
+    assert rpwd.actor_lr(tr, 9999) == pytest.approx(3e-5)
+    cfg = smoke_cfg(tmp_path, train__env_steps=600, train__prefill=150, train__ac_lr=1e-3, train__ac_lr_end=1e-4,
+                    train__eval_every=10_000, train__log_every=150)
+    rd = rpwd.train(cfg)
+    lrs = [r["ac/lr"] for r in rpwd.metrics_rows(rd, "ac/lr")]
+    assert len(lrs) == 3 and lrs[0] > lrs[1] > lrs[2] > 1e-4, lrs  # window means of a falling rate
+    ck = rpwd.load_checkpoint(rd / "checkpoint.pt")
+    assert ck["opt_actor"]["param_groups"][0]["lr"] == pytest.approx(rpwd.actor_lr(cfg.train, 600))
+    assert ck["opt_critic"]["param_groups"][0]["lr"] == 1e-3  # the critic keeps ac_lr
 
 
 def test_resume_from_a_time_based_checkpoint(tmp_path):
@@ -1782,7 +1799,7 @@ def test_sparse_d_code_is_a_matrix_method_and_trains_on_smoke(smoke_teacher, tmp
     r = cli("--stage", "student", "--method", "sparse_d_code", "--preset", "smoke", "--out", str(smoke_teacher))
     assert r.returncode == 0, r.stderr[-2000:]  # trains, or says it already has (the parametrised test above)
     rd = smoke_teacher / "lane" / "sparse_d_code" / "seed0"
-    rows = [json.loads(l) for l in (rd / "metrics.jsonl").read_text().splitlines()]
+    rows = rpwd.metrics_rows(rd)
     logged = set().union(*rows)
     assert {"distill/imag_reward", "distill/imag_next_kl", "distill/imag_next_deter", "distill/pair",
             "distill/post_deter"} <= logged
