@@ -7,9 +7,10 @@ peer out yourself at the commit the rows name and point NM512_DIR at it.
     NM512_DIR=/tmp/nm512 python results/bench/nm512_side_by_side.py all 5 > side_by_side.json
 
 It needs nothing beyond requirements.txt: the peer's tensorboard import is stubbed (no logging happens here).
-Each row also counts its GFLOP per update (rpwd.count_gflop, torch's FlopCounterMode, over one more untimed update): the two agents at
-the same sizes do different amounts of work, and a time per update read against it, and against one 2048x2048 fp32
-matmul's GFLOP/s (the CPU's ceiling), says whether a row is slow because it does more or because it runs worse."""
+Each row also counts its GFLOP per update (rpwd.count_gflop, torch's FlopCounterMode, over one more untimed
+update): the two agents at the same sizes do different amounts of work, and a time per update read against it, and
+against one 2048x2048 fp32 matmul's GFLOP/s (the CPU's ceiling), says whether a row is slow because it does more or
+because it runs worse."""
 import json, os, subprocess, sys, time, statistics
 from pathlib import Path
 ROW = sys.argv[1] if len(sys.argv) > 1 else "all"
