@@ -247,6 +247,11 @@ class TrainConfig:
     log_every: int = 1_000  # env steps between metrics rows
     ckpt_every: int = 250  # updates between checkpoints (and one at the end) ...
     ckpt_minutes: float = 3.0  # ... and at most this much wall clock apart, so a kill loses minutes, not a run
+    # True: the run's agent is the one of the training evaluation (every eval_every env steps, on the seen routes)
+    # that earned the most return of the run's own reward, kept in best.pt; --stage eval, the report and a student's
+    # default teacher read it. For a policy that still swings between evaluations (the overtake teachers: one
+    # evaluation completes the overtake, the next stays out) the final checkpoint is one draw of it
+    keep_best: bool = False
     envs: int = 1  # environments stepped in one process with one batched policy forward per step
     # teacher only (METHODS: demos): the first N of the envs are driven by the task's scripted driver, taking a
     # uniformly random action with probability scripted_eps, so the teacher's replay holds a manoeuvre its own
@@ -313,7 +318,7 @@ class Config:
     seed: int = 0
     device: str = "cpu"
     out: str = "runs"
-    teacher: str = ""  # teacher checkpoint; default runs/<task>/dense/seed<seed>/checkpoint.pt
+    teacher: str = ""  # teacher checkpoint; default runs/<task>/dense/seed<seed>/best.pt (train.keep_best) or checkpoint.pt
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -2136,8 +2141,14 @@ def run_dir(cfg: Config) -> Path:
     return resolve(cfg.out) / cfg.task / cfg.method / f"seed{cfg.seed}"
 
 
+def agent_file(run: str | Path) -> Path:
+    """The file holding a run's agent: best.pt where train.keep_best kept one, else checkpoint.pt."""
+    rd = resolve(run)
+    return rd / "best.pt" if (rd / "best.pt").exists() else rd / "checkpoint.pt"
+
+
 def teacher_path(cfg: Config) -> Path:
-    return resolve(cfg.teacher) if cfg.teacher else resolve(cfg.out) / cfg.task / "dense" / f"seed{cfg.seed}" / "checkpoint.pt"
+    return resolve(cfg.teacher) if cfg.teacher else agent_file(resolve(cfg.out) / cfg.task / "dense" / f"seed{cfg.seed}")
 
 
 def save_checkpoint(path: Path, payload: dict) -> None:
@@ -2544,6 +2555,13 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             ev = aggregate(policy_episodes(agent, cfg, "train", tr.eval_episodes, seed=10_000 + st["step"], greedy=False))
             log({"step": st["step"], "updates": st["updates"], "wall_s": round(wall0 + time.time() - t_start, 1),
                  **{f"eval/{k}": v for k, v in ev.items()}})
+            if tr.keep_best and (st.get("best_return") is None or ev["return"] > st["best_return"]):
+                st["best_return"], st["best_step"] = ev["return"], st["step"]
+                # best.pt first, then checkpoint.pt records it: a kill between the two redoes this evaluation
+                save_checkpoint(rd / "best.pt", {"format": CKPT_FORMAT, "config": cfg_yaml, "state": dict(st),
+                                                 "latent": latent_shapes(cfg), "agent": agent.state_dict()})
+                st["wall"] = wall0 + time.time() - t_start
+                checkpoint()
             prog.start_phase(prog.phase, st["step"], st["updates"])  # the eval's time is not the phase's rate
         if time.time() - last_ckpt[0] > 60 * tr.ckpt_minutes:  # also during prefill and between updates
             st["wall"] = wall0 + time.time() - t_start
@@ -2593,11 +2611,13 @@ PAPER = {
 
 
 def load_agent(run: str | Path) -> tuple[Agent, Config, dict]:
-    ck = load_checkpoint(resolve(run) / "checkpoint.pt")
+    """The run's agent (agent_file: best.pt where train.keep_best kept one), its config and its checkpoint."""
+    path = agent_file(run)
+    ck = load_checkpoint(path)
     cfg = config_from_checkpoint(ck)
     cfg.device = cfg.device if torch.cuda.is_available() else "cpu"  # a GPU run evaluates on a CPU too
     agent = Agent(cfg)
-    load_weights(agent, ck, resolve(run) / "checkpoint.pt")
+    load_weights(agent, ck, path)
     agent.eval()
     return agent, cfg, ck
 
@@ -2613,13 +2633,15 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
     agent samples its actions in evaluation too (policy(mode="eval") -> .sample()), and the argmax of a
     10-way joint action is often a zero-throttle action while most of the mass drives, so the greedy
     numbers understate a trained actor and turn a near-uniform one into one arbitrary fixed action.
-    Writes run_dir/eval.json."""
+    The agent is the run's (agent_file: best.pt where train.keep_best kept one). Writes run_dir/eval.json."""
     check_choice("split", split, SPLITS + ("both",))
     rd = resolve(run_dir)
     agent, cfg, ck = load_agent(rd)
+    run_state = load_checkpoint(rd / "checkpoint.pt")["state"] if agent_file(rd).name == "best.pt" else ck["state"]
     torch.manual_seed(seed)
-    result = {"run": str(rd), "task": cfg.task, "method": cfg.method, "seed": cfg.seed, "env_steps": ck["state"]["step"],
-              "finished": ck["state"]["finished"], "eval_seed": seed, "per_route": per_route,
+    result = {"run": str(rd), "task": cfg.task, "method": cfg.method, "seed": cfg.seed, "env_steps": run_state["step"],
+              "finished": run_state["finished"], "agent": agent_file(rd).name, "agent_step": ck["state"]["step"],
+              "eval_seed": seed, "per_route": per_route,
               "success_rule": success_rule(cfg.task, cfg.env), "splits": {}}
     for sp in (SPLITS if split == "both" else (split,)):
         n = episodes if episodes is not None else per_route * len(make_routes(cfg.task, sp, cfg.env.lane_width))
@@ -3530,7 +3552,7 @@ def parse_args(argv=None):
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output root (default: runs/ next to rpwd.py)")
-    p.add_argument("--teacher", default=None, help="teacher checkpoint (default runs/<task>/dense/seed<seed>/checkpoint.pt)")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint (default runs/<task>/dense/seed<seed>/best.pt where train.keep_best kept one, else checkpoint.pt)")
     p.add_argument("--device", default=None, choices=["cpu", "cuda"])
     # extend: `--set a=1 --set b=2` keeps both (a plain store kept only the last flag's keys, silently)
     p.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",

@@ -1684,6 +1684,26 @@ def test_actor_lr_schedule_is_linear_in_env_steps_and_reaches_the_optimiser(tmp_
     assert ck["opt_critic"]["param_groups"][0]["lr"] == 1e-3  # the critic keeps ac_lr
 
 
+def test_keep_best_keeps_the_evaluation_with_the_most_return_and_the_run_reads_it(tmp_path):
+    cfg = smoke_cfg(tmp_path, train__env_steps=600, train__eval_every=150, train__log_every=150, train__keep_best=True)
+    rd = rpwd.train(cfg)
+    evals = rpwd.metrics_rows(rd, "eval/return")
+    assert [r["step"] for r in evals] == [150, 300, 450, 600]
+    best = max(evals, key=lambda r: r["eval/return"])  # first of equals: a later one must beat it
+    kept = rpwd.load_checkpoint(rd / "best.pt")
+    final = rpwd.load_checkpoint(rd / "checkpoint.pt")
+    assert kept["state"]["step"] == best["step"] and final["state"]["best_step"] == best["step"]
+    assert final["state"]["best_return"] == pytest.approx(best["eval/return"]) and "replay" not in kept
+    same = all(torch.equal(v, final["agent"][k]) for k, v in kept["agent"].items())
+    assert same == (best["step"] == 600), "best.pt holds the weights of its evaluation, not the final ones"
+    assert rpwd.agent_file(rd).name == "best.pt"
+    assert rpwd.teacher_path(smoke_cfg(tmp_path, method="sparse_d")) == rd / "best.pt"  # a student's default
+    ev = rpwd.evaluate(rd, split="train", episodes=1)
+    assert (ev["agent"], ev["agent_step"], ev["env_steps"], ev["finished"]) == ("best.pt", best["step"], 600, True)
+    plain = rpwd.train(smoke_cfg(tmp_path / "plain", train__env_steps=300, train__eval_every=150))
+    assert not (plain / "best.pt").exists() and rpwd.agent_file(plain).name == "checkpoint.pt"
+
+
 def test_resume_from_a_time_based_checkpoint(tmp_path):
     args = [sys.executable, str(ROOT / "rpwd.py"), "--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path),
             "--set", "train.env_steps=800", "train.ckpt_every=1000000", "train.ckpt_minutes=0.002"]
