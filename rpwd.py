@@ -51,7 +51,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import cv2
 import gymnasium as gym
@@ -275,6 +275,10 @@ class MethodConfig:
     policy_distill: bool = False  # ablation: KL(teacher actor || student actor) on replay states
     code_distill: bool = False  # the released code's extra imagination terms (see code_distill_losses)
     demos: bool = False  # train.scripted_envs applies (the privileged teacher); a student's replay is its own
+
+    @property
+    def uses_teacher(self) -> bool:  # the run loads the frozen teacher (train.teacher or its default)
+        return self.distill or self.init_from_teacher or self.policy_distill
 
 
 @dataclass
@@ -2203,6 +2207,8 @@ def load_teacher(cfg: Config) -> Agent:
         raise RpwdError(f"teacher {path} has other latent sizes: {', '.join(diff)}")
     teacher = Agent(tcfg)
     load_weights(teacher, ck, path)
+    # which teacher this is, for the student's argv.json: best.pt and checkpoint.pt of one run differ
+    teacher.source = {"path": str(path), "env_step": ck["state"]["step"]}
     teacher.eval()
     for p in teacher.parameters():
         p.requires_grad_(False)
@@ -2212,10 +2218,11 @@ def load_teacher(cfg: Config) -> Agent:
 class Progress:
     """One status line: env steps, rate, ETA and the last episode; redrawn in place on a terminal. The rate
     and ETA come from the current phase only (prefill runs far faster than training), and a window restarts
-    after each evaluation, so the first line after prefill already shows the training rate."""
+    after each evaluation, so the first line after prefill already shows the training rate. Evaluation counts
+    episodes instead (updates=None: no update rate)."""
 
-    def __init__(self, label: str, total: int, start: int, prefill: int = 0):
-        self.label, self.total, self.prefill = label, total, prefill
+    def __init__(self, label: str, total: int, start: int, prefill: int = 0, unit: str = "env steps"):
+        self.label, self.total, self.prefill, self.unit = label, total, prefill, unit  # unit: "env steps" or "episodes"
         self.tty = sys.stderr.isatty()
         self.phase, self.last_print = "prefill", 0.0
         self.t0, self.step0, self.upd0 = time.time(), start, 0
@@ -2230,17 +2237,18 @@ class Progress:
         if not force and (now - self.last_print < (1.0 if self.tty else 30.0) or el < (1.0 if self.tty else 10.0)):
             return
         self.last_print = now
-        sps, ups = (step - self.step0) / max(el, 1e-9), (updates - self.upd0) / max(el, 1e-9)
+        sps = (step - self.step0) / max(el, 1e-9)
+        ups = (updates - self.upd0) / max(el, 1e-9) if updates is not None else None
         if force:
             sps = (step - self.run[1]) / max(now - self.run[0], 1e-9)
-            ups = (updates - u0) / max(now - self.run[0], 1e-9)
+            ups = (updates - u0) / max(now - self.run[0], 1e-9) if updates is not None else None
         todo, what = (self.prefill - step, "prefill ETA") if self.phase == "prefill" else (self.total - step, "ETA")
         eta = todo / sps if sps > 0 else float("inf")
         eta_s = what + (" ?" if not math.isfinite(eta) else f" {int(eta // 60)}m{int(eta % 60):02d}s")
         frac = step / max(self.total, 1)
         bar = "#" * int(20 * frac) + "-" * (20 - int(20 * frac))
-        line = (f"{self.label} [{bar}] {step}/{self.total} env steps | {sps:.0f} env/s | {ups:.2f} upd/s | "
-                f"{eta_s} | {extra}")
+        rate = f"{sps:.0f} env/s | {ups:.2f} upd/s" if ups is not None else f"{sps:.2f} {self.unit}/s"
+        line = f"{self.label} [{bar}] {step}/{self.total} {self.unit} | {rate} | {eta_s} | {extra}"
         sys.stderr.write(("\r" + line + "\033[K") if self.tty else line + "\n")
         sys.stderr.flush()
 
@@ -2298,7 +2306,8 @@ def stack_obs(obs: list[dict]) -> dict:
     return {k: np.stack([o[k] for o in obs]) for k in obs[0]}
 
 
-def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]], greedy: bool = True) -> list[dict]:
+def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]], greedy: bool = True,
+                        on_episode: Callable[[], None] | None = None) -> list[dict]:
     """Episodes of the agent's policy in parallel, one batched forward per step over every env. jobs: one
     (route, seed) per episode, handed to envs as they come free; an env with no job left idles. Returns
     run_episode-like dicts in job order: infos, return, and how well the agent's models know the episode, all
@@ -2307,7 +2316,8 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
     the mean discounted return-to-go from them (return_to_go_mean); the reward head's mean prediction on the
     posteriors after the first, the last included (reward_pred), against the mean reward that came with those
     observations (reward_seen); on the step that ended an episode, the reward and continuation heads and the
-    collision flag decoded from the latent (terminal_crash_pred) beside the one observed."""
+    collision flag decoded from the latent (terminal_crash_pred) beside the one observed. on_episode is called
+    as each episode ends (a progress line)."""
     queue, out = list(enumerate(jobs)), [None] * len(jobs)
     cur = [None] * len(envs)  # per env: the job's index, last obs, infos, rewards, critic values, reward predictions
     state, first = None, np.zeros(len(envs), bool)
@@ -2372,12 +2382,14 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
                 ends[k]["pred"].append(float(last[i]))
                 ends[k]["cont"], ends[k]["crash"] = float(last_cont[i]), float(crash[i])
                 out[ends[k]["job"]] = finish(ends[k])
+                if on_episode:
+                    on_episode()
                 start(k)
     return out
 
 
 def policy_episodes(agent: Agent, cfg: Config, split: str, episodes: int | None, seed: int = 0,
-                    greedy: bool = True, n_envs: int = 16) -> list[dict]:
+                    greedy: bool = True, n_envs: int = 16, on_episode: Callable[[], None] | None = None) -> list[dict]:
     """Episodes cycling through the split's routes (every route once when episodes is None), up to
     n_envs at a time; episode e starts route e % routes with seed + e (spawn jitter varies with it)."""
     env_kw = dataclasses.asdict(cfg.env)
@@ -2385,7 +2397,7 @@ def policy_episodes(agent: Agent, cfg: Config, split: str, episodes: int | None,
     routes = [r.name for r in envs[0].routes]
     n = len(routes) if episodes is None else episodes
     envs += [make_env(cfg.task, split, cfg.method_cfg.reward, **env_kw) for _ in range(min(n, n_envs) - 1)]
-    eps = run_policy_episodes(envs, agent, [(e % len(routes), seed + e) for e in range(n)], greedy)
+    eps = run_policy_episodes(envs, agent, [(e % len(routes), seed + e) for e in range(n)], greedy, on_episode)
     return [{**episode_metrics(ep["infos"]), **{k: v for k, v in ep.items() if k != "infos"},
              "route": routes[e % len(routes)]} for e, ep in enumerate(eps)]
 
@@ -2401,7 +2413,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     torch.set_num_threads(tr.threads)
     torch.manual_seed(cfg.seed)
     label = f"{cfg.method} {cfg.task} seed{cfg.seed}"
-    teacher = load_teacher(cfg) if (mc.distill or mc.init_from_teacher or mc.policy_distill) else None
+    teacher = load_teacher(cfg) if mc.uses_teacher else None
     agent = Agent(cfg)
     envs = [make_env(cfg.task, "train", mc.reward, **dataclasses.asdict(cfg.env)) for _ in range(tr.envs)]
     replay = Replay(tr.replay_capacity, envs[0].observation_space["bev"].shape, cfg.seed, tr.prioritized, tr.alpha,
@@ -2410,7 +2422,8 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     st = {"step": 0, "updates": 0, "episodes": 0, "resets": 0, "credit": 0.0, "wall": 0.0, "finished": False}
     cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
     command = {"argv": argv if argv is not None else sys.argv, "machine": machine_info(), "code": code_version(),
-               "precision": precision_info(tr.bf16, cfg.device)}  # argv.json's record of this command
+               "precision": precision_info(tr.bf16, cfg.device),  # argv.json's record of this command
+               **({"teacher": teacher.source} if teacher is not None else {})}
     if ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
         old, new = flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg))
@@ -2626,14 +2639,15 @@ EVAL_PER_ROUTE = 5  # episodes per route and policy mode; the spawn jitter (0.3 
 
 
 def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = None, seed: int = 0,
-             per_route: int = EVAL_PER_ROUTE) -> dict:
+             per_route: int = EVAL_PER_ROUTE, progress: bool = False) -> dict:
     """Episodes over every route of the split(s), each route `per_route` times (or `episodes` in all),
     with the sampled policy (the headline: the paper's metrics in `aggregate`, per route in `routes`) and
     again with the greedy one (`aggregate.greedy_success`, episodes in `greedy_episodes`). The authors'
     agent samples its actions in evaluation too (policy(mode="eval") -> .sample()), and the argmax of a
     10-way joint action is often a zero-throttle action while most of the mass drives, so the greedy
     numbers understate a trained actor and turn a near-uniform one into one arbitrary fixed action.
-    The agent is the run's (agent_file: best.pt where train.keep_best kept one). Writes run_dir/eval.json."""
+    The agent is the run's (agent_file: best.pt where train.keep_best kept one). Writes run_dir/eval.json;
+    progress=True shows a progress line over all its episodes (minutes at the cpu preset)."""
     check_choice("split", split, SPLITS + ("both",))
     rd = resolve(run_dir)
     agent, cfg, ck = load_agent(rd)
@@ -2643,16 +2657,31 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
               "finished": run_state["finished"], "agent": agent_file(rd).name, "agent_step": ck["state"]["step"],
               "eval_seed": seed, "per_route": per_route,
               "success_rule": success_rule(cfg.task, cfg.env), "splits": {}}
-    for sp in (SPLITS if split == "both" else (split,)):
-        n = episodes if episodes is not None else per_route * len(make_routes(cfg.task, sp, cfg.env.lane_width))
-        eps = policy_episodes(agent, cfg, sp, n, seed=seed, greedy=False)
-        greedy = policy_episodes(agent, cfg, sp, n, seed=seed, greedy=True)
+    splits = SPLITS if split == "both" else (split,)
+    counts = {sp: episodes if episodes is not None else per_route * len(make_routes(cfg.task, sp, cfg.env.lane_width))
+              for sp in splits}
+    prog = Progress(f"eval {cfg.method} {cfg.task} seed{cfg.seed}", 2 * sum(counts.values()), 0, unit="episodes")
+    prog.start_phase("eval", 0, 0)  # sampled and greedy episodes of every split: no prefill
+    done = [0]
+
+    def tick(what: str) -> Callable[[], None] | None:
+        def on_episode() -> None:
+            done[0] += 1
+            prog.show(done[0], None, 0, what, force=done[0] == prog.total)
+        return on_episode if progress else None
+
+    for sp in splits:
+        n = counts[sp]
+        eps = policy_episodes(agent, cfg, sp, n, seed=seed, greedy=False, on_episode=tick(f"{sp} sampled"))
+        greedy = policy_episodes(agent, cfg, sp, n, seed=seed, greedy=True, on_episode=tick(f"{sp} greedy"))
         routes = {}
         for e in eps:
             routes.setdefault(e["route"], []).append(e)
         agg = {**aggregate(eps), "greedy_success": aggregate(greedy)["success"]}
         result["splits"][sp] = {"aggregate": agg, "routes": {r: aggregate(v) for r, v in routes.items()},
                                 "episodes": eps, "greedy_episodes": greedy}
+    if progress:
+        prog.close()
     (rd / "eval.json").write_text(json.dumps(result, indent=2))
     return result
 
@@ -3097,7 +3126,7 @@ def matrix_job(preset: str, task: str, method: str, seed: int, out: str = "runs"
     rd = train(cfg, argv=argv + (["--set", *overrides] if overrides else []))  # the cell as one CLI command
     ev = rd / "eval.json"
     if not ev.exists() or ev.stat().st_mtime < (rd / "checkpoint.pt").stat().st_mtime:
-        evaluate(rd)
+        evaluate(rd, progress=True)
         plot_run(rd)
         print(f"evaluated {rd}")
     return rd
@@ -3585,7 +3614,7 @@ def main(argv=None) -> int:
         elif args.stage == "eval":
             if not args.run:
                 raise RpwdError("--stage eval needs --run DIR (a run directory holding checkpoint.pt)")
-            res = evaluate(args.run, split=args.split or "both", episodes=args.episodes, seed=args.seed)
+            res = evaluate(args.run, split=args.split or "both", episodes=args.episodes, seed=args.seed, progress=True)
             for sp, block in res["splits"].items():
                 agg = block["aggregate"]
                 print(f"{sp} ({agg['episodes']} episodes): " + ", ".join(f"{k} {agg[k]:.3g}" for k in

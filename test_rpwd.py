@@ -1029,6 +1029,9 @@ def test_every_student_method_runs(smoke_teacher, method):
         assert {"distill/post_deter", "distill/post_stoch", "distill/prior_deter", "distill/prior_stoch"} <= logged
     if rpwd.METHODS[method].policy_distill:
         assert "distill/policy" in logged
+    meta = json.loads((rd / "argv.json").read_text())  # the run names the teacher file it read, and its env step
+    assert meta.get("teacher") == ({"path": str(smoke_teacher / "lane" / "dense" / "seed0" / "checkpoint.pt"),
+                                    "env_step": 300} if rpwd.METHODS[method].uses_teacher else None)
     assert not any(k.startswith("distill/") for k in logged) or method in ("sparse_d", "sparse_d_her", "sparse_d_code",
                                                                             "sparse_pd")
 
@@ -1173,6 +1176,8 @@ def test_eval_stage_and_video(smoke_teacher):
     rd = smoke_teacher / "lane" / "dense" / "seed0"
     r = cli("--stage", "eval", "--run", str(rd), "--episodes", "2", "--video")
     assert r.returncode == 0, r.stderr[-2000:]
+    # a progress line over every episode: 2 a split (train, test), sampled and greedy
+    assert "eval dense lane seed0 [####################] 8/8 episodes" in r.stderr, r.stderr[-2000:]
     ev = json.loads((rd / "eval.json").read_text())
     assert set(ev["splits"]) == {"train", "test"}
     assert ev["success_rule"] == "within 2 m of the route end, no collision"  # which rule made the numbers
