@@ -2376,8 +2376,10 @@ def run_policy_episodes(envs: list, agent: "Agent", jobs: list[tuple[int, int]],
                 feat = feat_of(d, z)
                 last = to_env(agent.wm.reward(feat))
                 last_cont = torch.sigmoid(agent.wm.cont(feat).squeeze(-1).float()).cpu().numpy()
-                # the collision flag the latent carries: the decoder's vector head only (its image would be thrown away)
-                crash = symexp(agent.wm.decoder.vec(feat)[:, 0].float()).cpu().numpy()
+                # the collision flag the latent carries: the decoder's vector head only (its image would be thrown
+                # away), under the autocast agent.decode runs it in (bf16 where train.bf16 is on)
+                with agent._autocast():
+                    crash = symexp(agent.wm.decoder.vec(feat)[:, 0].float()).cpu().numpy()
             for i, k in enumerate(idx):
                 ends[k]["pred"].append(float(last[i]))
                 ends[k]["cont"], ends[k]["crash"] = float(last_cont[i]), float(crash[i])
