@@ -2653,10 +2653,11 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
     check_choice("split", split, SPLITS + ("both",))
     rd = resolve(run_dir)
     agent, cfg, ck = load_agent(rd)
-    run_state = load_checkpoint(rd / "checkpoint.pt")["state"] if agent_file(rd).name == "best.pt" else ck["state"]
+    kept = agent_file(rd)  # the file load_agent read; the run's own progress is checkpoint.pt's
+    run_state = load_checkpoint(rd / "checkpoint.pt")["state"] if kept.name == "best.pt" else ck["state"]
     torch.manual_seed(seed)
     result = {"run": str(rd), "task": cfg.task, "method": cfg.method, "seed": cfg.seed, "env_steps": run_state["step"],
-              "finished": run_state["finished"], "agent": agent_file(rd).name, "agent_step": ck["state"]["step"],
+              "finished": run_state["finished"], "agent": kept.name, "agent_step": ck["state"]["step"],
               "eval_seed": seed, "per_route": per_route,
               "success_rule": success_rule(cfg.task, cfg.env), "splits": {}}
     splits = SPLITS if split == "both" else (split,)
