@@ -2162,6 +2162,13 @@ def save_checkpoint(path: Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+def write_text_atomic(path: Path, text: str) -> None:
+    """Like save_checkpoint: a kill mid-write leaves the previous file, never a truncated one."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def load_checkpoint(path: Path) -> dict:
     if not path.exists():
         raise RpwdError(f"no checkpoint at {path}")
@@ -2451,7 +2458,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         torch.set_rng_state(ck["rng"]["torch"])
         mpath = rd / "metrics.jsonl"  # rows logged after the checkpoint are redone from here
         kept = [l for l in mpath.read_text().splitlines() if l and json.loads(l)["step"] <= st["step"]] if mpath.exists() else []
-        mpath.write_text("".join(l + "\n" for l in kept))
+        write_text_atomic(mpath, "".join(l + "\n" for l in kept))
         # the run describes itself: config.yaml is what it now runs under (only resume-free keys can differ),
         # argv.json keeps the first command and adds each resuming one
         (rd / "config.yaml").write_text(cfg_yaml)
@@ -2461,7 +2468,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         except (OSError, ValueError):  # missing or unreadable: the resuming command still gets recorded
             meta = {}
         meta.setdefault("resumed", []).append({**command, "at_env_step": st["step"]})
-        apath.write_text(json.dumps(meta, indent=2))
+        write_text_atomic(apath, json.dumps(meta, indent=2))
         print(f"{label}: resuming from {ckpt_path} at env step {st['step']}, update {st['updates']}")
     else:
         (rd / "config.yaml").write_text(cfg_yaml)
@@ -2685,7 +2692,7 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
                                 "episodes": eps, "greedy_episodes": greedy}
     if progress:
         prog.close()
-    (rd / "eval.json").write_text(json.dumps(result, indent=2))
+    write_text_atomic(rd / "eval.json", json.dumps(result, indent=2))
     return result
 
 
@@ -3090,7 +3097,7 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
         raise RpwdError(f"every evaluated run under {runs} is void ({len(void)}: never met its goal in training)" if void
                         else f"no eval.json under {runs}/<task>/<method>/seed*/; run --stage eval first")
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
     (out / "tables.md").write_text(markdown_tables(summary) + "\n" + seed_markdown(valid) + "\n" + actor_markdown(valid)
                                    + "\n" + world_model_markdown(valid) + "\n" + void_markdown(void)
                                    + "\n" + wall_clock_table(*train_wall_clock(runs)))

@@ -1104,6 +1104,24 @@ def test_her_goal_stream_is_checkpointed(tmp_path):
     assert ck["rng"]["her"]["bit_generator"] == fresh["bit_generator"] and ck["rng"]["her"] != fresh  # it advanced
 
 
+def test_write_text_atomic_keeps_the_previous_file_when_killed(tmp_path, monkeypatch):
+    """What eval.json, summary.json and a resume's rewritten metrics.jsonl and argv.json are written with: a
+    write killed before its rename (here the rename itself) leaves the previous file whole."""
+    path = tmp_path / "eval.json"
+    path.write_text('{"old": 1}')
+
+    def killed(src, dst):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rpwd.os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        rpwd.write_text_atomic(path, '{"new": 2}')
+    assert json.loads(path.read_text()) == {"old": 1}
+    monkeypatch.undo()
+    rpwd.write_text_atomic(path, '{"new": 2}')
+    assert json.loads(path.read_text()) == {"new": 2} and not (tmp_path / "eval.json.tmp").exists()
+
+
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     calls = {"n": 0}
     real = rpwd.Agent.world_model_loss
