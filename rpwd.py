@@ -212,6 +212,10 @@ class TrainConfig:
     # on the very collision steps it trained on, a reward of +9 (seen: -485) and continuation 0.99 (seen: 0),
     # so imagination never shows a crash (results/measured.md)
     terminal_frac: float = 0.0
+    # fraction drawn among sequences holding a nonzero reward: a sparse student's goals and crashes, which are
+    # at most 7 of every 1 000 steps its batches show even with terminal_frac 0.25 (most terminal steps are exits
+    # and stalls, reward 0), so its reward head never predicts its goal (results/measured.md, session 31)
+    reward_frac: float = 0.0
     horizon: int = 15  # imagination steps
     gamma: float = 0.997  # 1 - 1/333
     lam: float = 0.95
@@ -451,6 +455,10 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     if not 0 <= cfg.train.scripted_envs < cfg.train.envs:  # at least one env for the agent's own episodes
         raise RpwdError(f"train.scripted_envs must be in [0, train.envs - 1] = [0, {cfg.train.envs - 1}], "
                         f"got {cfg.train.scripted_envs}")
+    tr = cfg.train
+    if min(tr.terminal_frac, tr.reward_frac) < 0 or tr.terminal_frac + tr.reward_frac > 1:
+        raise RpwdError(f"train.terminal_frac and train.reward_frac are shares of one batch: each >= 0, their sum "
+                        f"<= 1, got {tr.terminal_frac} and {tr.reward_frac}")
     return cfg
 
 
@@ -1283,17 +1291,24 @@ class Replay:
         base, local = (s // self.cap) * self.cap, s % self.cap
         return base[:, None] + (local[:, None] + np.arange(T)) % self.cap
 
-    def sample(self, batch: int, T: int, terminal_frac: float = 0.0) -> tuple[dict, np.ndarray, np.ndarray]:
+    def sample(self, batch: int, T: int, terminal_frac: float = 0.0,
+               reward_frac: float = 0.0) -> tuple[dict, np.ndarray, np.ndarray]:
         """(B, T) batch, its start slots and importance weights. terminal_frac: that fraction of the B sequences
         is drawn uniformly among those that hold an episode's terminal step (a collision, the goal), under 1% of
-        the steps uniform replay shows the world model; their importance weights are 1."""
+        the steps uniform replay shows the world model; reward_frac: that fraction among those holding a step
+        with a nonzero reward (for a sparse reward: the goal and the crashes, not the exits and stalls that make
+        most terminal steps; for a dense reward nearly every sequence). Their importance weights are 1; an
+        event the replay does not hold yet leaves its share to uniform replay."""
         starts = self._valid_starts(T)
         if len(starts) == 0:
             raise RpwdError(f"replay holds {self.size} steps, fewer than one sequence of {T}")
-        n_term = int(round(batch * terminal_frac))
-        ending = starts[self.data["is_terminal"][self._window(starts, T)].any(1)] if n_term else starts[:0]
-        n_term = n_term if len(ending) else 0
-        batch -= n_term
+        pools = []  # (starts holding the event, how many to draw), drawn after the uniform part
+        for frac, event in ((terminal_frac, self.data["is_terminal"]), (reward_frac, self.data["reward"] != 0)):
+            n = int(round(batch * frac))
+            pool = starts[event[self._window(starts, T)].any(1)] if n else starts[:0]
+            if len(pool):
+                pools.append((pool, n))
+        batch -= sum(n for _, n in pools)
         if self.prioritized:
             p = self.priority[starts] ** self.alpha
             p /= p.sum()
@@ -1304,9 +1319,9 @@ class Replay:
             pick = self.rng.integers(len(starts), size=batch)
             weights = np.ones(batch)
         s = starts[pick]
-        if n_term:
-            s = np.concatenate([s, ending[self.rng.integers(len(ending), size=n_term)]])
-            weights = np.concatenate([weights, np.ones(n_term)])
+        for pool, n in pools:
+            s = np.concatenate([s, pool[self.rng.integers(len(pool), size=n)]])
+            weights = np.concatenate([weights, np.ones(n)])
         idx = self._window(s, T)  # (B, T)
         seq = {k: v[idx] for k, v in self.data.items()}
         seq["is_first"][:, 0] = True  # a sequence starts from the learned initial state
@@ -2539,7 +2554,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
                 obs[k] = None
         st["credit"] += max(0, st["step"] - max(before, tr.prefill)) * tr.train_ratio / per_update
         while st["credit"] >= 1.0:
-            seq, starts, weights = replay.sample(base_batch, tr.seq_len, tr.terminal_frac)
+            seq, starts, weights = replay.sample(base_batch, tr.seq_len, tr.terminal_frac, tr.reward_frac)
             if mc.her:
                 seq, used, free = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env,
                                             cfg.her.min_goal_dist, cfg.her.mask_after_success)
