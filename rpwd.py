@@ -214,7 +214,8 @@ class TrainConfig:
     terminal_frac: float = 0.0
     # fraction drawn among sequences holding a nonzero reward: a sparse student's goals and crashes, which are
     # at most 7 of every 1 000 steps its batches show even with terminal_frac 0.25 (most terminal steps are exits
-    # and stalls, reward 0), so its reward head never predicts its goal (results/measured.md, session 31)
+    # and stalls, reward 0), so its reward head never predicts its goal. At 0.25 the head learns the goal but
+    # also a goal rate 16x the replay's, reward where none comes, which the actor chases: default 0 (session 31)
     reward_frac: float = 0.0
     horizon: int = 15  # imagination steps
     gamma: float = 0.997  # 1 - 1/333
