@@ -1304,9 +1304,9 @@ class Replay:
         if len(starts) == 0:
             raise RpwdError(f"replay holds {self.size} steps, fewer than one sequence of {T}")
         pools = []  # (starts holding the event, how many to draw), drawn after the uniform part
-        for frac, event in ((terminal_frac, self.data["is_terminal"]), (reward_frac, self.data["reward"] != 0)):
+        for frac, key in ((terminal_frac, "is_terminal"), (reward_frac, "reward")):
             n = int(round(batch * frac))
-            pool = starts[event[self._window(starts, T)].any(1)] if n else starts[:0]
+            pool = starts[(self.data[key][self._window(starts, T)] != 0).any(1)] if n else starts[:0]
             if len(pool):
                 pools.append((pool, n))
         batch -= sum(n for _, n in pools)
