@@ -217,6 +217,11 @@ class TrainConfig:
     # and stalls, reward 0), so its reward head never predicts its goal. At 0.25 the head learns the goal but
     # also a goal rate 16x the replay's, reward where none comes, which the actor chases: default 0 (session 31)
     reward_frac: float = 0.0
+    # True: the reward and continuation losses weight each sequence by u / q, its probability under uniform replay
+    # over its probability under the terminal_frac / reward_frac draw, so the heads learn the replay's own goal and
+    # crash rates (no reward predicted where none comes) while the image, vector and KL losses, the latent the
+    # heads read, still train on the oversampled sequences. Needs uniform replay (train.prioritized false)
+    unbias_heads: bool = False
     horizon: int = 15  # imagination steps
     gamma: float = 0.997  # 1 - 1/333
     lam: float = 0.95
@@ -457,6 +462,8 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
         raise RpwdError(f"train.scripted_envs must be in [0, train.envs - 1] = [0, {cfg.train.envs - 1}], "
                         f"got {cfg.train.scripted_envs}")
     tr = cfg.train
+    if tr.unbias_heads and tr.prioritized:
+        raise RpwdError("train.unbias_heads weights against uniform replay; it needs train.prioritized false")
     if min(tr.terminal_frac, tr.reward_frac) < 0 or tr.terminal_frac + tr.reward_frac > 1:
         raise RpwdError(f"train.terminal_frac and train.reward_frac are shares of one batch: each >= 0, their sum "
                         f"<= 1, got {tr.terminal_frac} and {tr.reward_frac}")
@@ -1292,18 +1299,20 @@ class Replay:
         base, local = (s // self.cap) * self.cap, s % self.cap
         return base[:, None] + (local[:, None] + np.arange(T)) % self.cap
 
-    def sample(self, batch: int, T: int, terminal_frac: float = 0.0,
-               reward_frac: float = 0.0) -> tuple[dict, np.ndarray, np.ndarray]:
+    def sample(self, batch: int, T: int, terminal_frac: float = 0.0, reward_frac: float = 0.0,
+               head_weights: bool = False) -> tuple[dict, np.ndarray, np.ndarray]:
         """(B, T) batch, its start slots and importance weights. terminal_frac: that fraction of the B sequences
         is drawn uniformly among those that hold an episode's terminal step (a collision, the goal), under 1% of
         the steps uniform replay shows the world model; reward_frac: that fraction among those holding a step
         with a nonzero reward (for a sparse reward: the goal and the crashes, not the exits and stalls that make
         most terminal steps; for a dense reward nearly every sequence). Their importance weights are 1; an
-        event the replay does not hold yet leaves its share to uniform replay."""
+        event the replay does not hold yet leaves its share to uniform replay. head_weights: seq["head_w"] (B, T)
+        holds each sequence's u / q, its probability under uniform replay over its probability under this draw,
+        so a loss weighted by it has uniform replay's expectation (train.unbias_heads)."""
         starts = self._valid_starts(T)
         if len(starts) == 0:
             raise RpwdError(f"replay holds {self.size} steps, fewer than one sequence of {T}")
-        pools = []  # (starts holding the event, how many to draw), drawn after the uniform part
+        total, pools = batch, []  # (starts holding the event, how many to draw), drawn after the uniform part
         for frac, key in ((terminal_frac, "is_terminal"), (reward_frac, "reward")):
             n = int(round(batch * frac))
             pool = starts[(self.data[key][self._window(starts, T)] != 0).any(1)] if n else starts[:0]
@@ -1327,6 +1336,11 @@ class Replay:
         seq = {k: v[idx] for k, v in self.data.items()}
         seq["is_first"][:, 0] = True  # a sequence starts from the learned initial state
         seq["mask"] = np.ones(idx.shape, np.float32)
+        if head_weights:  # N q(s) = share_uniform + sum_e share_e [s in pool_e] N / N_e
+            nq = np.full(len(s), batch / total)
+            for pool, n in pools:
+                nq += n / total * np.isin(s, pool) * len(starts) / len(pool)
+            seq["head_w"] = np.repeat((1.0 / nq)[:, None], T, 1).astype(np.float32)
         return seq, s, weights.astype(np.float32)
 
     def update_priorities(self, starts: np.ndarray, losses: np.ndarray) -> None:
@@ -1910,6 +1924,8 @@ class Agent(nn.Module):
             "cont": F.binary_cross_entropy_with_logits(self.wm.cont(feat).squeeze(-1).float(), 1 - b["is_terminal"].float(),
                                                        reduction="none") * tr.cont_scale,
         }
+        if "head_w" in b:  # train.unbias_heads: the event rates of uniform replay, on oversampled features
+            per["reward"], per["cont"] = per["reward"] * b["head_w"], per["cont"] * b["head_w"]
         dyn, rep = kl_losses(lat["post"], lat["prior"], tr.free_nats)
         per["dyn"], per["rep"] = dyn * tr.dyn_scale, rep * tr.rep_scale
         mask = b["mask"]
@@ -2185,11 +2201,13 @@ def write_text_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: Path) -> dict:
+def load_checkpoint(path: Path, mmap: bool = False) -> dict:
+    """mmap=True maps the file instead of reading it: a caller that wants only the run's state skips the replay
+    (most of a training checkpoint's 100 MB at the cpu preset)."""
     if not path.exists():
         raise RpwdError(f"no checkpoint at {path}")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        ck = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as e:  # truncated, not a zip, foreign pickle...
         raise RpwdError(f"corrupt checkpoint {path} ({type(e).__name__}); not loaded") from None
     if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT or "agent" not in ck:
@@ -2555,7 +2573,8 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
                 obs[k] = None
         st["credit"] += max(0, st["step"] - max(before, tr.prefill)) * tr.train_ratio / per_update
         while st["credit"] >= 1.0:
-            seq, starts, weights = replay.sample(base_batch, tr.seq_len, tr.terminal_frac, tr.reward_frac)
+            seq, starts, weights = replay.sample(base_batch, tr.seq_len, tr.terminal_frac, tr.reward_frac,
+                                                 tr.unbias_heads)
             if mc.her:
                 seq, used, free = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env,
                                             cfg.her.min_goal_dist, cfg.her.mask_after_success)
@@ -2677,7 +2696,7 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
     rd = resolve(run_dir)
     agent, cfg, ck = load_agent(rd)
     kept = agent_file(rd)  # the file load_agent read; the run's own progress is checkpoint.pt's
-    run_state = load_checkpoint(rd / "checkpoint.pt")["state"] if kept.name == "best.pt" else ck["state"]
+    run_state = load_checkpoint(rd / "checkpoint.pt", mmap=True)["state"] if kept.name == "best.pt" else ck["state"]
     torch.manual_seed(seed)
     result = {"run": str(rd), "task": cfg.task, "method": cfg.method, "seed": cfg.seed, "env_steps": run_state["step"],
               "finished": run_state["finished"], "agent": kept.name, "agent_step": ck["state"]["step"],
@@ -2686,15 +2705,17 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
     splits = SPLITS if split == "both" else (split,)
     counts = {sp: episodes if episodes is not None else per_route * len(make_routes(cfg.task, sp, cfg.env.lane_width))
               for sp in splits}
-    prog = Progress(f"eval {cfg.method} {cfg.task} seed{cfg.seed}", 2 * sum(counts.values()), 0, unit="episodes")
-    prog.start_phase("eval", 0, 0)  # sampled and greedy episodes of every split: no prefill
+    prog = Progress(f"eval {cfg.method} {cfg.task} seed{cfg.seed}", 2 * sum(counts.values()), 0,
+                    unit="episodes") if progress else None
+    if prog:
+        prog.start_phase("eval", 0, 0)  # sampled and greedy episodes of every split: no prefill
     done = [0]
 
     def tick(what: str) -> Callable[[], None] | None:
         def on_episode() -> None:
             done[0] += 1
             prog.show(done[0], None, 0, what, force=done[0] == prog.total)
-        return on_episode if progress else None
+        return on_episode if prog else None
 
     for sp in splits:
         n = counts[sp]
@@ -2706,7 +2727,7 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
         agg = {**aggregate(eps), "greedy_success": aggregate(greedy)["success"]}
         result["splits"][sp] = {"aggregate": agg, "routes": {r: aggregate(v) for r, v in routes.items()},
                                 "episodes": eps, "greedy_episodes": greedy}
-    if progress:
+    if prog:
         prog.close()
     write_text_atomic(rd / "eval.json", json.dumps(result, indent=2))
     return result

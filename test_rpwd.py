@@ -760,6 +760,50 @@ def test_replay_draws_rewarding_sequences_at_reward_frac():
         rpwd.load_config("smoke", overrides=["train.terminal_frac=0.6", "train.reward_frac=0.5"])
 
 
+def test_head_weights_give_the_oversampled_draw_uniform_replays_expectation():
+    """train.unbias_heads: with head_w, a batch drawn at terminal_frac / reward_frac estimates uniform replay's mean
+    of any per-sequence quantity (here: holds the goal, holds an exit) without bias, where the unweighted draw
+    overstates the goal ~10x; without oversampling every weight is 1. The flag needs uniform replay."""
+    r = rpwd.Replay(400, (3, 4, 4), 0)
+    for i in range(400):  # the goal (+200) at 300; exits (terminal, reward 0) at 100 and 200
+        r.add({"reward": 200.0 if i == 300 else 0.0, "is_first": i % 100 == 1, "is_terminal": i % 100 == 0 and i > 0})
+    starts = r._valid_starts(8)
+    win = r._window(starts, 8)
+    truth = {k: (r.data[k][win] != 0).any(1).mean() for k in ("reward", "is_terminal")}  # uniform replay's rates
+    plain, weighted, ws = {k: [] for k in truth}, {k: [] for k in truth}, []
+    for _ in range(300):
+        seq, _, _ = r.sample(64, 8, terminal_frac=0.25, reward_frac=0.25, head_weights=True)
+        w = seq["head_w"][:, 0]
+        assert (seq["head_w"] == w[:, None]).all()  # one weight per sequence, on each of its steps
+        ws.append(w.mean())
+        for k in truth:
+            held = (seq[k] != 0).any(1)
+            plain[k].append(held.mean())
+            weighted[k].append((w * held).mean())
+    for k in truth:
+        assert abs(np.mean(weighted[k]) - truth[k]) < 0.15 * truth[k], (k, np.mean(weighted[k]), truth[k])
+    assert np.mean(plain["reward"]) > 5 * truth["reward"]  # what the heads saw unweighted
+    assert abs(np.mean(ws) - 1) < 0.05  # E_q[u / q] = 1: the losses keep their scale
+    assert np.allclose(r.sample(16, 8, head_weights=True)[0]["head_w"], 1.0)
+    with pytest.raises(rpwd.RpwdError, match="needs train.prioritized false"):
+        rpwd.load_config("smoke", overrides=["train.unbias_heads=true", "train.prioritized=true"])
+    # in the world-model loss head_w scales the reward and continuation terms only
+    cfg = smoke_cfg()
+    torch.manual_seed(0)
+    agent = rpwd.Agent(cfg)
+    seq, _ = _batch(cfg)
+    terms = {}
+    for w in (None, 1.0, 0.5):
+        if w is not None:
+            seq["head_w"] = np.full_like(seq["reward"], w)
+        with torch.no_grad():
+            torch.manual_seed(1)  # the same posterior draws each time
+            terms[w] = {k: float(v) for k, v in agent.world_model_loss(agent.to_tensors(seq))[1].items()}
+    assert terms[None] == terms[1.0]
+    for k, v in terms[0.5].items():
+        assert v == pytest.approx(terms[None][k] * (0.5 if k in ("reward", "cont") else 1.0), rel=1e-5), k
+
+
 def test_replay_draws_terminal_sequences_at_terminal_frac():
     """terminal_frac of each batch holds an episode's terminal step (here 2 terminals in 400 steps, which plain
     uniform replay puts in about 4% of its 8-step sequences); 0 draws exactly as before."""
