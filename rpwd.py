@@ -219,8 +219,8 @@ class TrainConfig:
     reward_frac: float = 0.0
     # True: the reward and continuation losses weight each sequence by u / q, its probability under uniform replay
     # over its probability under the terminal_frac / reward_frac draw, so the heads learn the replay's own goal and
-    # crash rates (no reward predicted where none comes) while the image, vector and KL losses, the latent the
-    # heads read, still train on the oversampled sequences. Needs uniform replay (train.prioritized false)
+    # crash rates while the image, vector and KL losses, the latent the heads read, still train on the oversampled
+    # sequences. Needs uniform replay (train.prioritized false)
     unbias_heads: bool = False
     horizon: int = 15  # imagination steps
     gamma: float = 0.997  # 1 - 1/333
