@@ -1312,22 +1312,22 @@ class Replay:
         starts = self._valid_starts(T)
         if len(starts) == 0:
             raise RpwdError(f"replay holds {self.size} steps, fewer than one sequence of {T}")
-        total, pools = batch, []  # (starts holding the event, how many to draw), drawn after the uniform part
+        pools = []  # (starts holding the event, how many to draw), drawn after the uniform part
         for frac, key in ((terminal_frac, "is_terminal"), (reward_frac, "reward")):
             n = int(round(batch * frac))
             pool = starts[(self.data[key][self._window(starts, T)] != 0).any(1)] if n else starts[:0]
             if len(pool):
                 pools.append((pool, n))
-        batch -= sum(n for _, n in pools)
+        n_uniform = batch - sum(n for _, n in pools)
         if self.prioritized:
             p = self.priority[starts] ** self.alpha
             p /= p.sum()
-            pick = self.rng.choice(len(starts), batch, p=p)
+            pick = self.rng.choice(len(starts), n_uniform, p=p)
             weights = (len(starts) * p[pick]) ** -self.beta
             weights /= weights.max()
         else:
-            pick = self.rng.integers(len(starts), size=batch)
-            weights = np.ones(batch)
+            pick = self.rng.integers(len(starts), size=n_uniform)
+            weights = np.ones(n_uniform)
         s = starts[pick]
         for pool, n in pools:
             s = np.concatenate([s, pool[self.rng.integers(len(pool), size=n)]])
@@ -1337,9 +1337,9 @@ class Replay:
         seq["is_first"][:, 0] = True  # a sequence starts from the learned initial state
         seq["mask"] = np.ones(idx.shape, np.float32)
         if head_weights:  # N q(s) = share_uniform + sum_e share_e [s in pool_e] N / N_e
-            nq = np.full(len(s), batch / total)
+            nq = np.full(len(s), n_uniform / batch)
             for pool, n in pools:
-                nq += n / total * np.isin(s, pool) * len(starts) / len(pool)
+                nq += n / batch * np.isin(s, pool) * len(starts) / len(pool)
             seq["head_w"] = np.repeat((1.0 / nq)[:, None], T, 1).astype(np.float32)
         return seq, s, weights.astype(np.float32)
 

@@ -738,19 +738,22 @@ def test_replay_respects_capacity_priorities_and_seed():
     assert w.max() == 1.0 and np.allclose(w[starts != 7], 1.0) and np.allclose(w[starts == 7], (1 / 100) ** 0.7)
 
 
+def _goal_ring() -> "rpwd.Replay":
+    """400 steps: one goal (+200) at 300, and terminal steps that pay nothing (exits) at 100 and 200."""
+    r = rpwd.Replay(400, (3, 4, 4), 0)
+    for i in range(400):
+        r.add({"reward": 200.0 if i == 300 else 0.0, "is_first": i % 100 == 1, "is_terminal": i % 100 == 0 and i > 0})
+    return r
+
+
 def test_replay_draws_rewarding_sequences_at_reward_frac():
     """reward_frac of each batch holds a step with a nonzero reward, drawn after the uniform part and the
     terminal_frac part, so terminal_frac alone draws as before; a replay with no such step yet draws uniformly."""
-    def ring():
-        r = rpwd.Replay(400, (3, 4, 4), 0)
-        for i in range(400):  # one goal (+200) at 300, and terminal steps that pay nothing (exits) at 100 and 200
-            r.add({"reward": 200.0 if i == 300 else 0.0, "is_first": i % 100 == 1, "is_terminal": i % 100 == 0 and i > 0})
-        return r
-    seq, starts, w = ring().sample(64, 8, terminal_frac=0.25, reward_frac=0.25)
+    seq, starts, w = _goal_ring().sample(64, 8, terminal_frac=0.25, reward_frac=0.25)
     assert (seq["reward"][48:] == 200).any(1).all() and np.allclose(w, 1.0)
     assert seq["is_terminal"][32:48].any(1).all() and not (seq["reward"][32:48] == 200).any(1).all()  # exits too
     assert (seq["reward"][:32] == 200).any(1).mean() < 0.2  # uniform: the goal is in 2% of 8-step windows
-    a, b = ring().sample(64, 8, terminal_frac=0.25), ring().sample(64, 8, terminal_frac=0.25, reward_frac=0.0)
+    a, b = _goal_ring().sample(64, 8, terminal_frac=0.25), _goal_ring().sample(64, 8, terminal_frac=0.25, reward_frac=0.0)
     assert all(np.array_equal(a[0][k], b[0][k]) for k in a[0])
     silent = rpwd.Replay(50, (3, 4, 4), 0)
     for i in range(50):
@@ -764,9 +767,7 @@ def test_head_weights_give_the_oversampled_draw_uniform_replays_expectation():
     """train.unbias_heads: with head_w, a batch drawn at terminal_frac / reward_frac estimates uniform replay's mean
     of any per-sequence quantity (here: holds the goal, holds an exit) without bias, where the unweighted draw
     overstates the goal ~10x; without oversampling every weight is 1. The flag needs uniform replay."""
-    r = rpwd.Replay(400, (3, 4, 4), 0)
-    for i in range(400):  # the goal (+200) at 300; exits (terminal, reward 0) at 100 and 200
-        r.add({"reward": 200.0 if i == 300 else 0.0, "is_first": i % 100 == 1, "is_terminal": i % 100 == 0 and i > 0})
+    r = _goal_ring()
     starts = r._valid_starts(8)
     win = r._window(starts, 8)
     truth = {k: (r.data[k][win] != 0).any(1).mean() for k in ("reward", "is_terminal")}  # uniform replay's rates
