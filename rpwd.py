@@ -3641,7 +3641,10 @@ def config_from_args(args, method: str) -> Config:
     for key in ("out", "teacher", "device"):
         if getattr(args, key) is not None:
             cli[key] = getattr(args, key)
-    return load_config(args.preset, args.task, method, merge(cli, parse_sets(args.set)))
+    cfg = load_config(args.preset, args.task, method, merge(cli, parse_sets(args.set)))
+    if cfg.teacher and not cfg.method_cfg.uses_teacher:  # else it would sit unread in config.yaml
+        raise RpwdError(f"method {method} reads no teacher: drop --teacher / teacher=")
+    return cfg
 
 
 def main(argv=None) -> int:

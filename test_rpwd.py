@@ -1237,6 +1237,14 @@ def test_checkpoint_from_other_networks_is_refused_in_one_line(smoke_teacher, tm
     assert r.returncode == 2 and "does not fit this version's networks" in r.stderr
 
 
+def test_a_teacher_given_to_a_method_that_reads_none_is_refused(tmp_path):
+    for args in (("--stage", "student", "--method", "sparse", "--teacher", "x.pt"),
+                 ("--stage", "teacher", "--set", "teacher=x.pt")):
+        r = cli(*args, "--preset", "smoke", "--out", str(tmp_path))
+        assert r.returncode == 2 and "reads no teacher" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "lane").exists()  # refused before any run directory is made
+
+
 def test_distillation_without_a_teacher_names_the_command(tmp_path):
     r = cli("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path))
     assert r.returncode == 2 and "python rpwd.py --stage teacher --task lane --preset smoke --seed 0" in r.stderr
