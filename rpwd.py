@@ -461,6 +461,8 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     if not 0 <= cfg.train.scripted_envs < cfg.train.envs:  # at least one env for the agent's own episodes
         raise RpwdError(f"train.scripted_envs must be in [0, train.envs - 1] = [0, {cfg.train.envs - 1}], "
                         f"got {cfg.train.scripted_envs}")
+    if cfg.teacher and not cfg.method_cfg.uses_teacher:  # else it would sit unread in config.yaml
+        raise RpwdError(f"method {cfg.method} reads no teacher: drop --teacher / teacher=")
     tr = cfg.train
     if tr.unbias_heads and tr.prioritized:
         raise RpwdError("train.unbias_heads weights against uniform replay; it needs train.prioritized false")
@@ -3641,10 +3643,7 @@ def config_from_args(args, method: str) -> Config:
     for key in ("out", "teacher", "device"):
         if getattr(args, key) is not None:
             cli[key] = getattr(args, key)
-    cfg = load_config(args.preset, args.task, method, merge(cli, parse_sets(args.set)))
-    if cfg.teacher and not cfg.method_cfg.uses_teacher:  # else it would sit unread in config.yaml
-        raise RpwdError(f"method {method} reads no teacher: drop --teacher / teacher=")
-    return cfg
+    return load_config(args.preset, args.task, method, merge(cli, parse_sets(args.set)))
 
 
 def main(argv=None) -> int:

@@ -1243,6 +1243,8 @@ def test_a_teacher_given_to_a_method_that_reads_none_is_refused(tmp_path):
         r = cli(*args, "--preset", "smoke", "--out", str(tmp_path))
         assert r.returncode == 2 and "reads no teacher" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "lane").exists()  # refused before any run directory is made
+    with pytest.raises(rpwd.RpwdError, match="reads no teacher"):  # rpwd.train's callers (API, matrix) too
+        rpwd.load_config("smoke", "lane", "sparse_her", {"teacher": "x.pt"})
 
 
 def test_distillation_without_a_teacher_names_the_command(tmp_path):
