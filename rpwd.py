@@ -3626,6 +3626,7 @@ def parse_args(argv=None):
     p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS),
                    help="matrix: only these methods (their teachers always run)")
     p.add_argument("--jobs", type=int, default=1, help="matrix: cells at once, each with cpu_count // jobs threads")
+    p.add_argument("--results", default="results", help="matrix: where its report goes (default results/ next to rpwd.py)")
     p.add_argument("--route", type=int, default=0)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seed", type=int, default=0)
@@ -3686,8 +3687,8 @@ def main(argv=None) -> int:
             print(void_markdown(evaluated_runs(args.runs)[1]))
             print(f"wrote {resolve(out)}/summary.json, tables.md and plots")
         elif args.stage == "matrix":
-            matrix(args.preset, args.seeds, args.tasks, out=args.out or "runs", overrides=args.set, jobs=args.jobs,
-                   methods=args.methods)
+            matrix(args.preset, args.seeds, args.tasks, out=args.out or "runs", results=args.results, overrides=args.set,
+                   jobs=args.jobs, methods=args.methods)
         elif args.stage == "render":
             cfg = config_from_args(args, "dense")
             split = args.split if args.split in SPLITS else "train"

@@ -1415,6 +1415,14 @@ def _pids_naming(text: str) -> list[int]:
 
 
 @pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads /proc")
+def test_matrix_cli_writes_its_report_where_results_says(tmp_path, monkeypatch):
+    seen = {}
+    monkeypatch.setattr(rpwd, "matrix", lambda *a, **k: seen.update(k))
+    assert rpwd.main(["--stage", "matrix", "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "res")]) == 0
+    assert (seen["out"], seen["results"]) == (str(tmp_path / "runs"), str(tmp_path / "res"))
+    assert rpwd.main(["--stage", "matrix"]) == 0 and seen["results"] == "results"  # the default: results/ beside rpwd.py
+
+
 def test_stopping_the_matrix_stops_its_cells(tmp_path):
     import signal
     import time
