@@ -1402,6 +1402,14 @@ def test_matrix_jobs_run_cells_in_parallel_with_the_serial_losses(tmp_path, monk
     assert rpwd.config_from_args(rpwd.parse_args(argv[1:]), "sparse").seed == 1  # the cell as one CLI command
 
 
+def test_matrix_cli_writes_its_report_where_results_says(tmp_path, monkeypatch):
+    seen = {}
+    monkeypatch.setattr(rpwd, "matrix", lambda *a, **k: seen.update(k))
+    assert rpwd.main(["--stage", "matrix", "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "res")]) == 0
+    assert (seen["out"], seen["results"]) == (str(tmp_path / "runs"), str(tmp_path / "res"))
+    assert rpwd.main(["--stage", "matrix"]) == 0 and seen["results"] == "results"  # the default: results/ beside rpwd.py
+
+
 def _pids_naming(text: str) -> list[int]:
     """Live processes whose command line holds `text` (Linux /proc), zombies excluded."""
     pids = []
@@ -1415,14 +1423,6 @@ def _pids_naming(text: str) -> list[int]:
 
 
 @pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads /proc")
-def test_matrix_cli_writes_its_report_where_results_says(tmp_path, monkeypatch):
-    seen = {}
-    monkeypatch.setattr(rpwd, "matrix", lambda *a, **k: seen.update(k))
-    assert rpwd.main(["--stage", "matrix", "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "res")]) == 0
-    assert (seen["out"], seen["results"]) == (str(tmp_path / "runs"), str(tmp_path / "res"))
-    assert rpwd.main(["--stage", "matrix"]) == 0 and seen["results"] == "results"  # the default: results/ beside rpwd.py
-
-
 def test_stopping_the_matrix_stops_its_cells(tmp_path):
     import signal
     import time
