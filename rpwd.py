@@ -3034,9 +3034,31 @@ def train_wall_clock(runs: str | Path) -> tuple[dict, dict]:
     return wall, machines
 
 
-def wall_clock_table(wall: dict, machines: dict) -> str:
-    """Markdown: minutes per run (mean ± std over seeds) for each task x method, the hours of all runs, and
-    the machines they were timed on (a timing means little without its CPU)."""
+def matrix_hours(runs: str | Path) -> dict | None:
+    """How long the matrix's cells took, from <runs>/matrix_log.jsonl (each cell's start and end, training and
+    evaluation): the sum over cells, and the hours in which at least one cell ran, the union of their intervals
+    (what a user waits: with --jobs 2 about half the sum; a stopped matrix's gaps are not counted). None without
+    a log."""
+    log = resolve(runs) / "matrix_log.jsonl"
+    if not log.exists():
+        return None
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    busy, cur = 0.0, None  # the union of [start, end], intervals in start order
+    for start, end in sorted((r["start"], r["end"]) for r in rows):
+        if cur is None or start > cur[1]:
+            busy += 0.0 if cur is None else cur[1] - cur[0]
+            cur = [start, end]
+        else:
+            cur[1] = max(cur[1], end)
+    busy += 0.0 if cur is None else cur[1] - cur[0]
+    return {"cells": len(rows), "sum_h": sum(r["end"] - r["start"] for r in rows) / 3600, "busy_h": busy / 3600,
+            "jobs": sorted({r.get("jobs", 1) for r in rows})}
+
+
+def wall_clock_table(wall: dict, machines: dict, log: dict | None = None) -> str:
+    """Markdown: minutes per run (mean ± std over seeds) for each task x method, the hours of all runs, the
+    machines they were timed on (a timing means little without its CPU) and, with the matrix's log
+    (matrix_hours), the hours it ran."""
     out = ["### Training wall clock (min per run)\n", "| Task | Method | runs | min per run | total [h] |", "|---|---|---|---|---|"]
     for task, methods in wall.items():
         for m, seeds in methods.items():
@@ -3046,6 +3068,10 @@ def wall_clock_table(wall: dict, machines: dict) -> str:
     total = [v for methods in wall.values() for seeds in methods.values() for v in seeds.values()]
     out.append(f"\nAll {len(total)} runs: {sum(total) / 3600:.2f} h of training wall clock, timed on:\n")
     out += [f"- {label}: {n} run(s)" for label, n in machines.items()]
+    if log:
+        out.append(f"\nThe matrix's log (`matrix_log.jsonl`, training and evaluation): {log['cells']} cell run(s), "
+                   f"{log['sum_h']:.2f} h summed over cells, {log['busy_h']:.2f} h with at least one cell running "
+                   f"(--jobs {', '.join(map(str, log['jobs']))}).")
     return "\n".join(out) + "\n"
 
 
@@ -3139,10 +3165,13 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
     (out / "tables.md").write_text(markdown_tables(summary) + "\n" + seed_markdown(valid) + "\n" + actor_markdown(valid)
                                    + "\n" + world_model_markdown(valid) + "\n" + void_markdown(void)
-                                   + "\n" + wall_clock_table(*train_wall_clock(runs)))
+                                   + "\n" + wall_clock_table(*train_wall_clock(runs), matrix_hours(runs)))
     plot_report(valid, summary, out)
     plot_headline(summary, out)
     if (out / "runs").resolve() != runs:  # records: the valid runs under out/runs, the void ones under out/void
+        if (runs / "matrix_log.jsonl").exists():  # beside the records, so a report of out/runs reads it too
+            (out / "runs").mkdir(parents=True, exist_ok=True)
+            shutil.copy2(runs / "matrix_log.jsonl", out / "runs" / "matrix_log.jsonl")
         for rd in valid + list(void):
             dst = out / ("void" if rd in void else "runs") / rd.relative_to(runs)
             dst.mkdir(parents=True, exist_ok=True)

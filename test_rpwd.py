@@ -1043,6 +1043,28 @@ def test_report_aggregates_across_seeds(tmp_path):
     assert "- Test Xeon, no bf16 units, fp32, 1 torch thread(s): 1 run(s)" in md
     assert "- unknown machine (no argv.json): 4 run(s)" in md
     assert "| lane | Sparse + D (ours) | 2 | 90.00 ± 10.00 | 45.00 ± 5.00 | 50.00 ± 10.00 | 25.00 ± 5.00 |" in md
+    assert "The matrix's log" not in md  # no matrix_log.jsonl: no line about it
+
+
+def test_matrix_hours_are_the_union_of_the_cells_not_their_sum(tmp_path):
+    runs = tmp_path / "runs"
+    _fake_run(runs, "lane", "sparse", 0, 10.0, 0.0)
+    # two cells at once (0-3600 and 1800-5400 s), a stop, then one more (9000-10800): 2.5 h summed over cells,
+    # 2.0 h with one running (the 3600 s stop is not time the matrix ran)
+    cells = [(0, 3600, 2), (1800, 5400, 2), (9000, 10800, 1)]
+    (runs / "matrix_log.jsonl").write_text("\n".join(json.dumps({"task": "lane", "method": "sparse", "seed": i, "start": a,
+                                                                 "end": b, "rc": 0, "jobs": j})
+                                                     for i, (a, b, j) in enumerate(cells)) + "\n")
+    hours = rpwd.matrix_hours(runs)
+    assert hours == {"cells": 3, "sum_h": 2.5, "busy_h": 2.0, "jobs": [1, 2]}
+    assert rpwd.matrix_hours(tmp_path / "elsewhere") is None
+    rpwd.report(runs, tmp_path / "results")
+    line = ("The matrix's log (`matrix_log.jsonl`, training and evaluation): 3 cell run(s), 2.50 h summed over cells, "
+            "2.00 h with at least one cell running (--jobs 1, 2).")
+    assert line in (tmp_path / "results" / "tables.md").read_text()
+    # the log travels with the records, so a report of the committed records says the same
+    rpwd.report(tmp_path / "results" / "runs", tmp_path / "results")
+    assert line in (tmp_path / "results" / "tables.md").read_text()
 
 
 # ----------------------------------------------------------------------------------------------------
