@@ -3043,14 +3043,10 @@ def matrix_hours(runs: str | Path) -> dict | None:
     if not log.exists():
         return None
     rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-    busy, cur = 0.0, None  # the union of [start, end], intervals in start order
-    for start, end in sorted((r["start"], r["end"]) for r in rows):
-        if cur is None or start > cur[1]:
-            busy += 0.0 if cur is None else cur[1] - cur[0]
-            cur = [start, end]
-        else:
-            cur[1] = max(cur[1], end)
-    busy += 0.0 if cur is None else cur[1] - cur[0]
+    busy, reached = 0.0, -math.inf  # the union of the [start, end]: in start order, each adds what lies past
+    for start, end in sorted((r["start"], r["end"]) for r in rows):  # the furthest end so far
+        busy += max(0.0, end - max(start, reached))
+        reached = max(reached, end)
     return {"cells": len(rows), "sum_h": sum(r["end"] - r["start"] for r in rows) / 3600, "busy_h": busy / 3600,
             "jobs": sorted({r.get("jobs", 1) for r in rows})}
 
