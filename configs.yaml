@@ -50,10 +50,14 @@ presets:
           # None of those teachers came back into its lane after the pass; with three of the eight envs driven by
           # the scripted overtake (demonstrations of the way back, the privileged teacher's only) and the +200
           # overtake bonus paid over the way back (ot_overtake_spread) seed 0 completes the overtake in 96.7% of
-          # the seen episodes and seed 2 passes without a crash (results/measured.md, session 23)
+          # the seen episodes and seed 2 passes without a crash (results/measured.md, session 23). At 30 000 env
+          # steps zero to two of three seeds completed the overtake (four draws: 1, 0, 1, 1); trained on to 50 000,
+          # keeping the weights of its best training evaluation (a policy that overtakes at one evaluation can ram
+          # the lead at the next), two of three in both draws (results/measured.md, sessions 30 and 36)
           dense:
             env: {ot_ttc: 20.0, ot_overtake_spread: true}
-            train: {terminal_frac: 0.25, reward_loss_scale: 10.0, cont_scale: 10.0, scripted_envs: 3}
+            train: {env_steps: 50000, keep_best: true, terminal_frac: 0.25, reward_loss_scale: 10.0, cont_scale: 10.0,
+                    scripted_envs: 3}
   # the paper's Tables wm-arch and ac-train, for a GPU
   paper:
     env: {bev_size: 128}
