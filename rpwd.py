@@ -3212,21 +3212,22 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     unfinished ones resume, so it can be stopped and restarted at any time. jobs > 1 runs that many cells at
     once, each in its own process with cpu_count // jobs torch threads (two 2-thread trainings on 2 cores
     slow each other several times over), its output in <run>/log.txt; a student starts once its teacher is
-    done. Each cell's start and end go to <out>/matrix_log.jsonl. Stopping the matrix stops its cells."""
+    done. Each cell that ran (trained, evaluated or was stopped) logs its start and end to
+    <out>/matrix_log.jsonl. Stopping the matrix stops its cells."""
     plan, outp = matrix_plan(seeds, tasks, methods), resolve(out)
     outp.mkdir(parents=True, exist_ok=True)
 
-    def record(cell, t0: float, rc: int) -> None:
+    def files(cell) -> tuple:  # what a cell's work leaves: a newer checkpoint or eval.json
+        rd = outp / cell[0] / cell[1] / f"seed{cell[2]}"
+        return tuple(f.stat().st_mtime if f.exists() else None for f in (rd / "checkpoint.pt", rd / "eval.json"))
+
+    def record(cell, t0: float, rc: int, before: tuple) -> None:
+        if rc == 0 and files(cell) == before:  # finished and evaluated by an earlier matrix: nothing ran
+            return
         with open(outp / "matrix_log.jsonl", "a") as f:
             f.write(json.dumps({"task": cell[0], "method": cell[1], "seed": cell[2], "start": round(t0, 1),
                                 "end": round(time.time(), 1), "rc": rc, "jobs": jobs}) + "\n")
 
-    if jobs <= 1:
-        for cell in plan:
-            t0 = time.time()
-            matrix_job(preset, *cell, out=out, overrides=overrides)
-            record(cell, t0, 0)
-        return report(out, results)
     sets = list(overrides or []) + [f"train.threads={max(1, (os.cpu_count() or 1) // jobs)}"]
     pending, running, done, failed = list(plan), {}, set(), []
     # a stopped matrix (Ctrl-C or SIGTERM) stops its running cells too, each keeping its last checkpoint,
@@ -3234,7 +3235,15 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     in_main = threading.current_thread() is threading.main_thread()  # (signal handlers live there only)
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler) if in_main else None
     try:
-        while pending or running:
+        for cell in plan if jobs <= 1 else ():  # one cell at a time, in this process, with every thread
+            t0, before = time.time(), files(cell)
+            try:
+                matrix_job(preset, *cell, out=out, overrides=overrides)
+            except BaseException as e:  # stopped (Ctrl-C, SIGTERM) or failed: logged as the CLI would exit
+                record(cell, t0, 130 if isinstance(e, KeyboardInterrupt) else 1, before)
+                raise
+            record(cell, t0, 0, before)
+        while jobs > 1 and (pending or running):
             for cell in [c for c in pending if c[1] == "dense" or (c[0], "dense", c[2]) in done]:
                 if len(running) >= jobs or failed:
                     break
@@ -3246,31 +3255,32 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                         f"try:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
                         "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')\n"
                         "except KeyboardInterrupt:\n    sys.exit('rpwd: interrupted; the last checkpoint is kept')")  # one line, as the CLI's
+                before = files(cell)
                 with open(log, "a") as f:
                     proc = subprocess.Popen([sys.executable, "-c", code], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
-                running[cell] = (proc, time.time(), log)
+                running[cell] = (proc, time.time(), log, before)
                 pending.remove(cell)
             if failed and not running:
                 break
             time.sleep(0.5)
-            for cell, (proc, t0, log) in list(running.items()):
+            for cell, (proc, t0, log, before) in list(running.items()):
                 if proc.poll() is not None:
-                    record(cell, t0, proc.returncode)
+                    record(cell, t0, proc.returncode, before)
                     del running[cell]
                     if proc.returncode == 0:
                         done.add(cell)
                     else:
                         failed.append((cell, log))
     except KeyboardInterrupt:
-        for proc, _, _ in running.values():
+        for proc, *_ in running.values():
             proc.terminate()
-        for cell, (proc, t0, _) in running.items():
+        for cell, (proc, t0, _, before) in running.items():
             try:
                 proc.wait(timeout=60)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-            record(cell, t0, proc.returncode)
+            record(cell, t0, proc.returncode, before)
         raise
     finally:
         if previous is not None:

@@ -1390,6 +1390,8 @@ def test_matrix_skips_finished_runs(tmp_path, monkeypatch):
     summary = rpwd.matrix("smoke", seeds=[0], tasks=["lane"], out=str(tmp_path / "runs"), results=str(tmp_path / "res"),
                           overrides=sets)
     assert [p.stat().st_mtime for p in cks] == mtimes  # nothing retrained
+    log = [json.loads(l) for l in (tmp_path / "runs" / "matrix_log.jsonl").read_text().splitlines()]
+    assert [(r["method"], r["rc"]) for r in log] == [("dense", 0), ("sparse", 0)]  # the skips are not cell runs
     # both cells are reported: the teacher in the summary, the 160-step sparse student (it never met its goal)
     # as void in the tables
     valid, void = rpwd.evaluated_runs(tmp_path / "runs")
@@ -1469,6 +1471,29 @@ def test_stopping_the_matrix_stops_its_cells(tmp_path):
     assert all(r["rc"] != 0 for r in rows)  # recorded as stopped, not done
     for log in logs:
         assert "Traceback" not in log.read_text() and "rpwd: interrupted" in log.read_text()
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads /proc")
+def test_stopping_a_one_job_matrix_logs_its_cell_as_stopped(tmp_path):
+    import signal
+    import time
+    out = tmp_path / "runs"
+    with open(tmp_path / "stdout.txt", "w") as f:
+        parent = subprocess.Popen([sys.executable, str(ROOT / "rpwd.py"), "--stage", "matrix", "--preset", "smoke",
+                                   "--tasks", "lane", "--seeds", "0", "--methods", "sparse", "--jobs", "1",
+                                   "--out", str(out), "--set", "train.env_steps=100000"],
+                                  cwd=ROOT, stdout=f, stderr=subprocess.PIPE, text=True)
+        metrics = out / "lane" / "dense" / "seed0" / "metrics.jsonl"
+        deadline = time.time() + 180
+        while time.time() < deadline and not (metrics.exists() and metrics.read_text().strip()):
+            time.sleep(0.5)
+        parent.send_signal(signal.SIGTERM)  # what `kill` sends a matrix left running in the background
+        _, err = parent.communicate(timeout=120)
+    assert parent.returncode == 130 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("rpwd: interrupted")
+    rows = [json.loads(l) for l in (out / "matrix_log.jsonl").read_text().splitlines()]
+    assert [(r["method"], r["seed"], r["rc"], r["jobs"]) for r in rows] == [("dense", 0, 130, 1)]
+    assert rows[0]["end"] > rows[0]["start"]
 
 
 def test_notebook_runs_top_to_bottom(tmp_path, monkeypatch):
