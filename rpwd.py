@@ -3217,8 +3217,11 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     plan, outp = matrix_plan(seeds, tasks, methods), resolve(out)
     outp.mkdir(parents=True, exist_ok=True)
 
+    def cell_dir(cell) -> Path:  # the run directory train() gives the cell
+        return outp / cell[0] / cell[1] / f"seed{cell[2]}"
+
     def files(cell) -> tuple:  # what a cell's work leaves: a newer checkpoint or eval.json
-        rd = outp / cell[0] / cell[1] / f"seed{cell[2]}"
+        rd = cell_dir(cell)
         return tuple(f.stat().st_mtime if f.exists() else None for f in (rd / "checkpoint.pt", rd / "eval.json"))
 
     def record(cell, t0: float, rc: int, before: tuple) -> None:
@@ -3235,19 +3238,20 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     in_main = threading.current_thread() is threading.main_thread()  # (signal handlers live there only)
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler) if in_main else None
     try:
-        for cell in plan if jobs <= 1 else ():  # one cell at a time, in this process, with every thread
-            t0, before = time.time(), files(cell)
-            try:
-                matrix_job(preset, *cell, out=out, overrides=overrides)
-            except BaseException as e:  # stopped (Ctrl-C, SIGTERM) or failed: logged as the CLI would exit
-                record(cell, t0, 130 if isinstance(e, KeyboardInterrupt) else 1, before)
-                raise
-            record(cell, t0, 0, before)
-        while jobs > 1 and (pending or running):
+        if jobs <= 1:  # one cell at a time, in this process, with every thread
+            for cell in plan:
+                t0, before = time.time(), files(cell)
+                try:
+                    matrix_job(preset, *cell, out=out, overrides=overrides)
+                except BaseException as e:  # stopped (Ctrl-C, SIGTERM) or failed: logged as the CLI would exit
+                    record(cell, t0, 130 if isinstance(e, KeyboardInterrupt) else 1, before)
+                    raise
+                record(cell, t0, 0, before)
+        while jobs > 1 and (pending or running):  # else: up to `jobs` cells at once, each its own process
             for cell in [c for c in pending if c[1] == "dense" or (c[0], "dense", c[2]) in done]:
                 if len(running) >= jobs or failed:
                     break
-                log = outp / cell[0] / cell[1] / f"seed{cell[2]}" / "log.txt"
+                log = cell_dir(cell) / "log.txt"
                 log.parent.mkdir(parents=True, exist_ok=True)
                 # SIGTERM, not SIGINT, stops a cell: a matrix started in the background (`&`, nohup) hands its
                 # children an ignored SIGINT
