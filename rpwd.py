@@ -2175,8 +2175,13 @@ def resolve(path: str | Path) -> Path:
     return p if p.is_absolute() else ROOT / p
 
 
+def run_path(out: str | Path, task: str, method: str, seed: int) -> Path:
+    """The one run-directory layout: <out>/<task>/<method>/seed<N>."""
+    return resolve(out) / task / method / f"seed{seed}"
+
+
 def run_dir(cfg: Config) -> Path:
-    return resolve(cfg.out) / cfg.task / cfg.method / f"seed{cfg.seed}"
+    return run_path(cfg.out, cfg.task, cfg.method, cfg.seed)
 
 
 def agent_file(run: str | Path) -> Path:
@@ -2186,21 +2191,23 @@ def agent_file(run: str | Path) -> Path:
 
 
 def teacher_path(cfg: Config) -> Path:
-    return resolve(cfg.teacher) if cfg.teacher else agent_file(resolve(cfg.out) / cfg.task / "dense" / f"seed{cfg.seed}")
+    return resolve(cfg.teacher) if cfg.teacher else agent_file(run_path(cfg.out, cfg.task, "dense", cfg.seed))
+
+
+def write_atomic(path: Path, write) -> None:
+    """write(tmp) fills a temp file in the same folder, then it is renamed over `path`: a kill mid-write leaves
+    the previous file, never a truncated one."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
 
 
 def save_checkpoint(path: Path, payload: dict) -> None:
-    """Atomic: write a temp file in the same folder, then rename over the old checkpoint."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    write_atomic(path, lambda tmp: torch.save(payload, tmp))
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    """Like save_checkpoint: a kill mid-write leaves the previous file, never a truncated one."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_atomic(path, lambda tmp: tmp.write_text(text))
 
 
 def load_checkpoint(path: Path, mmap: bool = False) -> dict:
@@ -3217,11 +3224,8 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     plan, outp = matrix_plan(seeds, tasks, methods), resolve(out)
     outp.mkdir(parents=True, exist_ok=True)
 
-    def cell_dir(cell) -> Path:  # the run directory train() gives the cell
-        return outp / cell[0] / cell[1] / f"seed{cell[2]}"
-
     def files(cell) -> tuple:  # what a cell's work leaves: a newer checkpoint or eval.json
-        rd = cell_dir(cell)
+        rd = run_path(out, *cell)
         return tuple(f.stat().st_mtime if f.exists() else None for f in (rd / "checkpoint.pt", rd / "eval.json"))
 
     def record(cell, t0: float, rc: int, before: tuple) -> None:
@@ -3247,34 +3251,35 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                     record(cell, t0, 130 if isinstance(e, KeyboardInterrupt) else 1, before)
                     raise
                 record(cell, t0, 0, before)
-        while jobs > 1 and (pending or running):  # else: up to `jobs` cells at once, each its own process
-            for cell in [c for c in pending if c[1] == "dense" or (c[0], "dense", c[2]) in done]:
-                if len(running) >= jobs or failed:
+        else:  # up to `jobs` cells at once, each its own process
+            while pending or running:
+                for cell in [c for c in pending if c[1] == "dense" or (c[0], "dense", c[2]) in done]:
+                    if len(running) >= jobs or failed:
+                        break
+                    log = run_path(out, *cell) / "log.txt"
+                    log.parent.mkdir(parents=True, exist_ok=True)
+                    # SIGTERM, not SIGINT, stops a cell: a matrix started in the background (`&`, nohup) hands its
+                    # children an ignored SIGINT. Errors exit with one line, as the CLI's do.
+                    code = (f"import signal, sys, rpwd\nsignal.signal(signal.SIGTERM, signal.default_int_handler)\n"
+                            f"try:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
+                            "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')\n"
+                            "except KeyboardInterrupt:\n    sys.exit('rpwd: interrupted; the last checkpoint is kept')")
+                    before = files(cell)
+                    with open(log, "a") as f:
+                        proc = subprocess.Popen([sys.executable, "-c", code], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
+                    running[cell] = (proc, time.time(), log, before)
+                    pending.remove(cell)
+                if failed and not running:
                     break
-                log = cell_dir(cell) / "log.txt"
-                log.parent.mkdir(parents=True, exist_ok=True)
-                # SIGTERM, not SIGINT, stops a cell: a matrix started in the background (`&`, nohup) hands its
-                # children an ignored SIGINT
-                code = (f"import signal, sys, rpwd\nsignal.signal(signal.SIGTERM, signal.default_int_handler)\n"
-                        f"try:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
-                        "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')\n"
-                        "except KeyboardInterrupt:\n    sys.exit('rpwd: interrupted; the last checkpoint is kept')")  # one line, as the CLI's
-                before = files(cell)
-                with open(log, "a") as f:
-                    proc = subprocess.Popen([sys.executable, "-c", code], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
-                running[cell] = (proc, time.time(), log, before)
-                pending.remove(cell)
-            if failed and not running:
-                break
-            time.sleep(0.5)
-            for cell, (proc, t0, log, before) in list(running.items()):
-                if proc.poll() is not None:
-                    record(cell, t0, proc.returncode, before)
-                    del running[cell]
-                    if proc.returncode == 0:
-                        done.add(cell)
-                    else:
-                        failed.append((cell, log))
+                time.sleep(0.5)
+                for cell, (proc, t0, log, before) in list(running.items()):
+                    if proc.poll() is not None:
+                        record(cell, t0, proc.returncode, before)
+                        del running[cell]
+                        if proc.returncode == 0:
+                            done.add(cell)
+                        else:
+                            failed.append((cell, log))
     except KeyboardInterrupt:
         for proc, *_ in running.values():
             proc.terminate()
