@@ -3,7 +3,7 @@ method: sparse_init
 preset: cpu
 seed: 1
 device: cpu
-out: /work/rpwd_runs/m20
+out: /work/rpwd_runs/m37
 teacher: ''
 env:
   bev_size: 32
@@ -48,6 +48,7 @@ env:
   ot_goal: 0.0
   ot_exceed: 200.0
   ot_overtake: 200.0
+  ot_overtake_spread: false
   ot_overtake_ahead: 8.0
   ot_overtake_centre: 0.68
   ot_success_needs_overtake: false
@@ -70,6 +71,7 @@ model:
   layers: 2
   unimix: 0.01
   bins: 255
+  twohot: symlog
 train:
   env_steps: 20000
   prefill: 2000
@@ -81,6 +83,8 @@ train:
   alpha: 0.7
   beta: 0.7
   terminal_frac: 0.0
+  reward_frac: 0.0
+  unbias_heads: false
   horizon: 15
   gamma: 0.997
   lam: 0.95
@@ -96,6 +100,7 @@ train:
   wm_eps: 1.0e-08
   wm_clip: 1000.0
   ac_lr: 0.0003
+  ac_lr_end: 0.0
   ac_eps: 1.0e-05
   ac_clip: 100.0
   entropy: 0.0003
@@ -108,10 +113,11 @@ train:
   log_every: 1000
   ckpt_every: 250
   ckpt_minutes: 3.0
+  keep_best: false
   envs: 8
   scripted_envs: 0
   scripted_eps: 0.3
-  threads: 1
+  threads: 2
   bf16: auto
 method_cfg:
   reward: sparse
@@ -140,3 +146,4 @@ her:
   k: 4
   horizon: 5
   min_goal_dist: 0.0
+  mask_after_success: true

@@ -1,0 +1,142 @@
+task: overtake
+method: sparse
+preset: cpu
+seed: 2
+device: cpu
+out: /work/rpwd_runs/m20
+teacher: ''
+env:
+  bev_size: 32
+  bev_metres: 40.0
+  bev_behind: 0.25
+  ot_bev_metres: 28.0
+  ot_bev_behind: 0.35
+  marking_width: 0.3
+  control_hz: 10.0
+  substeps: 2
+  max_steps: 1000
+  lane_width: 4.0
+  steer_gain: 1.0
+  cruise_kmh: 20.0
+  drag: 0.5
+  rolling: 0.2
+  spawn_jitter: 0.3
+  stall_kmh: 1.0
+  stall_seconds: 10.0
+  success_radius: 2.0
+  success_reward: 200.0
+  collision_penalty: 150.0
+  lane_centre: 10.0
+  lane_heading: 100.0
+  lane_speed: 1.0
+  lane_invasion: 20.0
+  lane_collision: 500.0
+  lane_progress: 60.0
+  lane_goal: 200.0
+  low_speed: 2.0
+  stall_penalty: 50.0
+  ot_speed_target: 5.0
+  ot_speed_scale: 0.5
+  ot_progress: 60.0
+  ot_collision: 500.0
+  ot_stay: 0.3
+  ot_early_dist: 16.0
+  ot_pass_lane: true
+  ot_centre: 2.0
+  ot_time: 10.0
+  ot_return: 2.0
+  ot_goal: 0.0
+  ot_exceed: 200.0
+  ot_overtake: 200.0
+  ot_overtake_ahead: 8.0
+  ot_overtake_centre: 0.68
+  ot_success_needs_overtake: false
+  ot_band_right: 2.0
+  ot_band_left: 2.0
+  ot_off_band: 500.0
+  ot_ttc: 0.0
+  ot_ttc_seconds: 3.0
+  lead_swing_steer: 0.04
+  lead_swing_amplitude: 0.2
+  lead_swing_trigger: 20.0
+model:
+  cnn_depth: 8
+  vec_units: 16
+  deter: 128
+  stoch: 16
+  classes: 16
+  hidden: 128
+  units: 128
+  layers: 2
+  unimix: 0.01
+  bins: 255
+train:
+  env_steps: 30000
+  prefill: 2000
+  batch_size: 16
+  seq_len: 16
+  train_ratio: 24.0
+  replay_capacity: 30000
+  prioritized: false
+  alpha: 0.7
+  beta: 0.7
+  terminal_frac: 0.0
+  horizon: 15
+  gamma: 0.997
+  lam: 0.95
+  free_nats: 1.0
+  image_scale: 1.0
+  vec_scale: 1.0
+  reward_loss_scale: 1.0
+  cont_scale: 1.0
+  dyn_scale: 0.5
+  rep_scale: 0.1
+  reward_scale: 1.0
+  wm_lr: 0.0003
+  wm_eps: 1.0e-08
+  wm_clip: 1000.0
+  ac_lr: 0.0003
+  ac_eps: 1.0e-05
+  ac_clip: 100.0
+  entropy: 0.0003
+  slow_rate: 0.02
+  slowreg: 1.0
+  repval: 0.0
+  retnorm_decay: 0.99
+  eval_every: 5000
+  eval_episodes: 12
+  log_every: 1000
+  ckpt_every: 250
+  ckpt_minutes: 3.0
+  envs: 8
+  scripted_envs: 0
+  scripted_eps: 0.3
+  threads: 1
+  bf16: auto
+method_cfg:
+  reward: sparse
+  her: false
+  distill: false
+  init_from_teacher: false
+  policy_distill: false
+  code_distill: false
+  demos: false
+distill:
+  post_deter: 1.0
+  post_stoch: 1.0
+  prior_deter: 1.0
+  prior_stoch: 1.0
+  policy: 1.0
+  imag_reward: 0.5
+  imag_next_kl: 0.1
+  imag_next_deter: 0.1
+  pair: 0.5
+  pair_dim: 128
+  pair_steps: 4
+  pair_gamma: 0.99
+  pair_alpha_r: 1.0
+  pair_clip: 10.0
+her:
+  k: 4
+  horizon: 5
+  min_goal_dist: 0.0
