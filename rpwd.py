@@ -297,6 +297,11 @@ class DistillConfig:
     post_stoch: float = 1.0  # KL(teacher posterior || student posterior)
     prior_deter: float = 1.0  # MSE of the one-step open-loop deter (the prior path, see RSSM.observe)
     prior_stoch: float = 1.0  # KL(teacher prior || student prior)
+    # the two deter terms' reduction over the deter's D elements. "mean": an MSE, as the spec and the paper's appendix
+    # name it and as the released code computes it (jnp.mean). "sum": the squared L2 norm of the paper's equation,
+    # D times as heavy (128x at the cpu preset, 4096x at the paper's sizes), the kit's form before this knob. The
+    # KLs sum over the S variables under both, as in the released code (DreamerV3's Independent categoricals)
+    deter_norm: str = "mean"  # mean | sum
     policy: float = 1.0  # sparse_pd only: weight of KL(teacher actor || student actor)
     # sparse_d_code only: the released code's second world-model step (dreamerv3.yaml loss_scales)
     imag_reward: float = 0.5  # bisim_imag_reward_mse: MSE(student reward head, teacher reward head)
@@ -456,6 +461,7 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     check_choice("method_cfg.reward", cfg.method_cfg.reward, REWARDS)
     check_choice("train.bf16", cfg.train.bf16, BF16_CHOICES)
     check_choice("model.twohot", cfg.model.twohot, TWOHOT_SPACES)
+    check_choice("distill.deter_norm", cfg.distill.deter_norm, DETER_NORMS)
     if cfg.train.envs < 1:
         raise RpwdError(f"train.envs must be >= 1, got {cfg.train.envs}")
     if not 0 <= cfg.train.scripted_envs < cfg.train.envs:  # at least one env for the agent's own episodes
@@ -473,6 +479,7 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
 
 
 BF16_CHOICES = ("auto", "true", "false")
+DETER_NORMS = ("mean", "sum")
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")  # the CPU units that make bf16 matmuls faster than fp32
 
 
@@ -1727,15 +1734,17 @@ def replay_returns(reward: torch.Tensor, is_terminal: torch.Tensor, is_first: to
     return ret.T.contiguous(), 1 - last[:, :-1]
 
 
-def distill_losses(student: dict, teacher: dict, mask: torch.Tensor) -> dict:
+def distill_losses(student: dict, teacher: dict, mask: torch.Tensor, deter_norm: str = "mean") -> dict:
     """Latent alignment of the student to a frozen teacher on the same batch, each term a masked mean:
     post_deter = MSE(h^S, h^T); post_stoch = KL(q^T || q^S); prior_deter = MSE of the open-loop deter;
-    prior_stoch = KL(p^T || p^S). The teacher side is detached, so gradients reach only the student."""
+    prior_stoch = KL(p^T || p^S). deter_norm: the deter terms' mean ("mean", an MSE) or sum ("sum") over the
+    deter's elements (see DistillConfig). The teacher side is detached, so gradients reach only the student."""
     t = {k: v.detach() for k, v in teacher.items()}
+    sq = lambda a, b: (a - b).square().mean(-1) if deter_norm == "mean" else (a - b).square().sum(-1)
     per_step = {
-        "post_deter": ((student["deter"] - t["deter"]) ** 2).sum(-1),
+        "post_deter": sq(student["deter"], t["deter"]),
         "post_stoch": categorical_kl(t["post"], student["post"]),
-        "prior_deter": ((student["prior_deter"] - t["prior_deter"]) ** 2).sum(-1),
+        "prior_deter": sq(student["prior_deter"], t["prior_deter"]),
         "prior_stoch": categorical_kl(t["prior"], student["prior"]),
     }
     denom = mask.sum().clamp(min=1)
@@ -1948,7 +1957,7 @@ class Agent(nn.Module):
             with torch.no_grad():
                 t_lat = self.teacher.observe(b, prior_deter=mc.distill)
         if t_lat is not None and mc.distill:
-            dl = distill_losses(lat, t_lat, b["mask"])
+            dl = distill_losses(lat, t_lat, b["mask"], d.deter_norm)
             weight = {"post_deter": d.post_deter, "post_stoch": d.post_stoch,
                       "prior_deter": d.prior_deter, "prior_stoch": d.prior_stoch}
             total = total + sum(weight[k] * v for k, v in dl.items())
@@ -2161,6 +2170,20 @@ OTHER_TASK_KEYS = {
 
 # a dense-reward run never reads the sparse reward, so resuming a teacher ignores its knobs
 SPARSE_REWARD_KEYS = {"env.success_reward", "env.collision_penalty"}
+# and each method flag reads its own distillation knobs only, so resuming ignores the others
+DISTILL_READS = {"distill": {"post_deter", "post_stoch", "prior_deter", "prior_stoch", "deter_norm"},
+                 "code_distill": {"imag_reward", "imag_next_kl", "imag_next_deter", "pair", "pair_dim", "pair_steps",
+                                  "pair_gamma", "pair_alpha_r", "pair_clip"},
+                 "policy_distill": {"policy"}}
+
+# what a run made before a knob existed behaved as, where the knob's default is another form: resuming such a run
+# is refused unless the knob is set to its old form, instead of going on under a loss it did not start with
+LEGACY_VALUES = {"distill.deter_norm": "sum"}
+
+
+def unread_distill_keys(mc: MethodConfig) -> set[str]:
+    read = {k for flag, keys in DISTILL_READS.items() if getattr(mc, flag) for k in keys}
+    return {f"distill.{f.name}" for f in dataclasses.fields(DistillConfig) if f.name not in read}
 
 
 def flatten(d: dict, prefix: str = "") -> dict:
@@ -2478,11 +2501,12 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
                **({"teacher": teacher.source} if teacher is not None else {})}
     if ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
-        old, new = flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg))
+        old, new = {**LEGACY_VALUES, **flatten(yaml.safe_load(ck["config"]))}, flatten(dataclasses.asdict(cfg))
         added_at_default = {k for k, v in flatten(dataclasses.asdict(Config())).items() if k not in old and new.get(k) == v}
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)
                       and k not in RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | added_at_default
-                      | (SPARSE_REWARD_KEYS if mc.reward == "dense" else set()))
+                      | (SPARSE_REWARD_KEYS if mc.reward == "dense" else set())
+                      | unread_distill_keys(mc))
         if diff:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
                             f"use another --out or remove the run directory")

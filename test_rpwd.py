@@ -2,6 +2,7 @@
 
 Run: python -m pytest -q test_rpwd.py
 """
+import dataclasses
 import json
 import math
 import re
@@ -864,6 +865,33 @@ def test_distillation_is_zero_for_identical_weights_and_positive_otherwise():
             assert all(float(v) > 0.0 for v in dl.values()), dl
 
 
+def test_distillation_deter_terms_are_means_or_sums_over_elements_and_kls_sums_over_variables():
+    g = torch.Generator().manual_seed(0)
+    B, T, D, S, K = 2, 3, 5, 4, 3
+    lat = lambda: {"deter": torch.randn(B, T, D, generator=g), "prior_deter": torch.randn(B, T, D, generator=g),
+                   "post": torch.randn(B, T, S, K, generator=g).log_softmax(-1),
+                   "prior": torch.randn(B, T, S, K, generator=g).log_softmax(-1)}
+    s, t = lat(), lat()
+    mask = torch.ones(B, T)
+    mask[0, -1] = 0.0
+    masked = lambda x: float((x * mask).sum() / mask.sum())
+    mean, total = rpwd.distill_losses(s, t, mask), rpwd.distill_losses(s, t, mask, deter_norm="sum")
+    for term, key in (("post_deter", "deter"), ("prior_deter", "prior_deter")):
+        assert float(mean[term]) == pytest.approx(masked(((s[key] - t[key]) ** 2).mean(-1)), rel=1e-6)  # an MSE
+        assert float(total[term]) == pytest.approx(D * float(mean[term]), rel=1e-6)  # the squared L2 norm
+    for term, key in (("post_stoch", "post"), ("prior_stoch", "prior")):  # KL(teacher || student), summed over S
+        kl = masked((t[key].exp() * (t[key] - s[key])).sum(-1).sum(-1))
+        assert float(mean[term]) == float(total[term]) == pytest.approx(kl, rel=1e-6)
+
+
+def test_every_distillation_knob_is_read_by_some_method_flag():
+    """Resuming ignores the distill.* knobs a run's method does not read (DISTILL_READS): a knob missing from the
+    table would be ignored by every run."""
+    read = set().union(*rpwd.DISTILL_READS.values())
+    assert read == {f.name for f in dataclasses.fields(rpwd.DistillConfig)}
+    assert all(hasattr(rpwd.MethodConfig(), flag) for flag in rpwd.DISTILL_READS)
+
+
 def test_no_gradient_reaches_the_teacher_and_terms_scale_with_weights():
     seq, _ = _batch(smoke_cfg())
     teacher, student = _teacher_and_student(same=False)
@@ -1186,6 +1214,32 @@ def test_resume_ignores_a_knob_added_later_at_its_default(smoke_teacher, tmp_pat
     assert r.returncode == 2 and "her.min_goal_dist" in r.stderr
 
 
+def test_resume_refuses_a_distilled_run_of_the_former_deter_sum(smoke_teacher, tmp_path):
+    """A sparse_d run made before distill.deter_norm existed trained on the sum form: resuming it under the default
+    mean is refused with a line naming the knob, and goes on with the knob set to sum. A run that reads no
+    distillation knob (the teacher) is not refused over it."""
+    teacher = smoke_teacher / "lane" / "dense" / "seed0"
+    r = cli("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path),
+            "--teacher", str(teacher / "checkpoint.pt"), "--set", "train.env_steps=200")
+    assert r.returncode == 0, r.stderr[-2000:]
+    shutil.copytree(teacher, tmp_path / "lane" / "dense" / "seed0")
+    for method in ("sparse_d", "dense"):
+        ck_path = tmp_path / "lane" / method / "seed0" / "checkpoint.pt"
+        ck = rpwd.load_checkpoint(ck_path)
+        old = yaml.safe_load(ck["config"])
+        del old["distill"]["deter_norm"]
+        ck["config"] = yaml.safe_dump(old, sort_keys=False)
+        rpwd.save_checkpoint(ck_path, ck)
+    student = ("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path),
+               "--set", "train.env_steps=200")
+    r = cli(*student)
+    assert r.returncode == 2 and "distill.deter_norm" in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
+    r = cli(*student[:-1], "train.env_steps=200", "distill.deter_norm=sum")
+    assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
+    r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path))
+    assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
+
+
 def test_her_goal_stream_is_checkpointed(tmp_path):
     cfg = smoke_cfg(tmp_path, method="sparse_her", train__env_steps=200)
     ck = rpwd.load_checkpoint(rpwd.train(cfg) / "checkpoint.pt")
@@ -1284,7 +1338,7 @@ def test_repeated_set_flags_all_apply():
 
 def test_cli_rejects_unknown_keys_and_types(tmp_path):
     for sets, needle in ((["train.nope=1"], "train.nope"), (["train.batch_size=big"], "wants int"),
-                         (["method_cfg.reward=shaped"], "dense, sparse")):
+                         (["method_cfg.reward=shaped"], "dense, sparse"), (["distill.deter_norm=l2"], "mean, sum")):
         r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path), "--set", *sets)
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr
 
