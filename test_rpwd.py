@@ -1234,7 +1234,7 @@ def test_resume_refuses_a_distilled_run_of_the_former_deter_sum(smoke_teacher, t
                "--set", "train.env_steps=200")
     r = cli(*student)
     assert r.returncode == 2 and "distill.deter_norm" in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
-    r = cli(*student[:-1], "train.env_steps=200", "distill.deter_norm=sum")
+    r = cli(*student, "distill.deter_norm=sum")  # one more --set pair
     assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
     r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path))
     assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
