@@ -3,7 +3,7 @@ method: sparse_d
 preset: cpu
 seed: 2
 device: cpu
-out: /work/rpwd_runs/m37
+out: /work/rpwd_runs/m40
 teacher: ''
 env:
   bev_size: 32
@@ -132,6 +132,7 @@ distill:
   post_stoch: 1.0
   prior_deter: 1.0
   prior_stoch: 1.0
+  deter_norm: mean
   policy: 1.0
   imag_reward: 0.5
   imag_next_kl: 0.1
