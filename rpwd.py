@@ -287,6 +287,10 @@ class MethodConfig:
     demos: bool = False  # train.scripted_envs applies (the privileged teacher); a student's replay is its own
 
     @property
+    def sparse_reward(self) -> bool:  # the run trains on the sparse reward (METHOD_READS: its knobs apply)
+        return self.reward == "sparse"
+
+    @property
     def uses_teacher(self) -> bool:  # the run loads the frozen teacher (train.teacher or its default)
         return self.distill or self.init_from_teacher or self.policy_distill
 
@@ -2168,22 +2172,24 @@ OTHER_TASK_KEYS = {
 }
 
 
-# a dense-reward run never reads the sparse reward, so resuming a teacher ignores its knobs
-SPARSE_REWARD_KEYS = {"env.success_reward", "env.collision_penalty"}
-# and each method flag reads its own distillation knobs only, so resuming ignores the others
-DISTILL_READS = {"distill": {"post_deter", "post_stoch", "prior_deter", "prior_stoch", "deter_norm"},
-                 "code_distill": {"imag_reward", "imag_next_kl", "imag_next_deter", "pair", "pair_dim", "pair_steps",
-                                  "pair_gamma", "pair_alpha_r", "pair_clip"},
-                 "policy_distill": {"policy"}}
+# the knobs each part of a method row reads (a MethodConfig flag or property), so resuming a run ignores those of the
+# parts its method does not use: a dense-reward teacher's sparse reward, another method's distillation weights
+METHOD_READS = {"sparse_reward": {"env.success_reward", "env.collision_penalty"},
+                "distill": {f"distill.{k}" for k in ("post_deter", "post_stoch", "prior_deter", "prior_stoch",
+                                                     "deter_norm")},
+                "code_distill": {f"distill.{k}" for k in ("imag_reward", "imag_next_kl", "imag_next_deter", "pair",
+                                                          "pair_dim", "pair_steps", "pair_gamma", "pair_alpha_r",
+                                                          "pair_clip")},
+                "policy_distill": {"distill.policy"}}
 
 # what a run made before a knob existed behaved as, where the knob's default is another form: resuming such a run
 # is refused unless the knob is set to its old form, instead of going on under a loss it did not start with
 LEGACY_VALUES = {"distill.deter_norm": "sum"}
 
 
-def unread_distill_keys(mc: MethodConfig) -> set[str]:
-    read = {k for flag, keys in DISTILL_READS.items() if getattr(mc, flag) for k in keys}
-    return {f"distill.{f.name}" for f in dataclasses.fields(DistillConfig) if f.name not in read}
+def unread_method_keys(mc: MethodConfig) -> set[str]:
+    read = set().union(*(keys for part, keys in METHOD_READS.items() if getattr(mc, part)))
+    return set().union(*METHOD_READS.values()) - read
 
 
 def flatten(d: dict, prefix: str = "") -> dict:
@@ -2505,8 +2511,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         added_at_default = {k for k, v in flatten(dataclasses.asdict(Config())).items() if k not in old and new.get(k) == v}
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)
                       and k not in RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | added_at_default
-                      | (SPARSE_REWARD_KEYS if mc.reward == "dense" else set())
-                      | unread_distill_keys(mc))
+                      | unread_method_keys(mc))
         if diff:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
                             f"use another --out or remove the run directory")

@@ -885,11 +885,13 @@ def test_distillation_deter_terms_are_means_or_sums_over_elements_and_kls_sums_o
 
 
 def test_every_distillation_knob_is_read_by_some_method_flag():
-    """Resuming ignores the distill.* knobs a run's method does not read (DISTILL_READS): a knob missing from the
+    """Resuming ignores the knobs a run's method does not read (METHOD_READS): a distill.* knob missing from the
     table would be ignored by every run."""
-    read = set().union(*rpwd.DISTILL_READS.values())
-    assert read == {f.name for f in dataclasses.fields(rpwd.DistillConfig)}
-    assert all(hasattr(rpwd.MethodConfig(), flag) for flag in rpwd.DISTILL_READS)
+    read = set().union(*rpwd.METHOD_READS.values())
+    assert {k for k in read if k.startswith("distill.")} == {f"distill.{f.name}" for f in dataclasses.fields(rpwd.DistillConfig)}
+    assert all(hasattr(rpwd.MethodConfig(), part) for part in rpwd.METHOD_READS)
+    flat = rpwd.flatten(dataclasses.asdict(rpwd.Config()))
+    assert read <= set(flat)  # every key it names is a config key
 
 
 def test_no_gradient_reaches_the_teacher_and_terms_scale_with_weights():
@@ -1190,9 +1192,11 @@ def test_resume_after_kill(tmp_path):
 
 
 def test_resume_checks_only_the_knobs_that_touch_the_run(smoke_teacher):
-    """A finished lane run is not refused over overtake reward knobs, and is refused over its own."""
+    """A finished lane teacher is not refused over overtake reward knobs, nor over the sparse reward and the
+    distillation weights it never reads (METHOD_READS), and is refused over its own."""
     out = str(smoke_teacher)
-    r = cli("--stage", "teacher", "--preset", "smoke", "--out", out, "--set", "env.ot_centre=3.0")
+    r = cli("--stage", "teacher", "--preset", "smoke", "--out", out, "--set", "env.ot_centre=3.0",
+            "env.success_reward=1.0", "distill.post_deter=0.5")
     assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
     r = cli("--stage", "teacher", "--preset", "smoke", "--out", out, "--set", "env.lane_centre=3.0")
     assert r.returncode == 2 and "env.lane_centre" in r.stderr
