@@ -12,6 +12,7 @@ Copy-paste commands (from the repository root):
     python rpwd.py --stage teacher                              # dense-reward lane teacher (cpu preset)
     python rpwd.py --stage student --method sparse_d            # the paper's student, from that teacher
     python rpwd.py --stage eval --run runs/lane/sparse_d/seed0  # seen + unseen routes -> eval.json
+    python rpwd.py --stage compare --run runs/lane/sparse_d/seed0 --against results/runs/lane/sparse_d/seed0
     python rpwd.py --stage explore                              # how often a random driver meets the goal
     python rpwd.py --stage render --task lane --split train     # a PNG strip of BEV frames
     python rpwd.py --stage bench                                # env, collection, update speed and GFLOP, peak RSS
@@ -2199,6 +2200,15 @@ def flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def config_diff(old: dict, new: dict, ignore: set[str]) -> list[str]:
+    """The keys whose values differ between a run's stored config and another, both flattened, less `ignore`. A
+    knob the stored run predates counts as its LEGACY_VALUES form, or as the other's value where that is the
+    knob's default (the run behaved as that default)."""
+    old = {**LEGACY_VALUES, **old}
+    added_at_default = {k for k, v in flatten(dataclasses.asdict(Config())).items() if k not in old and new.get(k) == v}
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k) and k not in ignore | added_at_default)
+
+
 def resolve(path: str | Path) -> Path:
     p = Path(path)
     return p if p.is_absolute() else ROOT / p
@@ -2507,11 +2517,8 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
                **({"teacher": teacher.source} if teacher is not None else {})}
     if ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
-        old, new = {**LEGACY_VALUES, **flatten(yaml.safe_load(ck["config"]))}, flatten(dataclasses.asdict(cfg))
-        added_at_default = {k for k, v in flatten(dataclasses.asdict(Config())).items() if k not in old and new.get(k) == v}
-        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)
-                      and k not in RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | added_at_default
-                      | unread_method_keys(mc))
+        diff = config_diff(flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg)),
+                           RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | unread_method_keys(mc))
         if diff:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
                             f"use another --out or remove the run directory")
@@ -2826,6 +2833,46 @@ def metrics_rows(run_dir: str | Path, key: str | None = None) -> list[dict]:
     """A run's metrics.jsonl rows, or only those that log `key` (e.g. "eval/success", "train/success")."""
     rows = [json.loads(l) for l in (resolve(run_dir) / "metrics.jsonl").read_text().splitlines() if l]
     return rows if key is None else [r for r in rows if key in r]
+
+
+def _run_record(run_dir: Path) -> dict:
+    """What compare_runs reads of a run directory or a committed record of one (results/runs/: no checkpoint)."""
+    if not (run_dir / "metrics.jsonl").exists() or not (run_dir / "config.yaml").exists():
+        raise RpwdError(f"{run_dir} is not a run directory (no metrics.jsonl or config.yaml)")
+    read = lambda name: json.loads((run_dir / name).read_text()) if (run_dir / name).exists() else None
+    try:
+        rec = {"config": yaml.safe_load((run_dir / "config.yaml").read_text()), "rows": metrics_rows(run_dir),
+               "argv": read("argv.json") or {}, "eval": read("eval.json")}
+    except (ValueError, yaml.YAMLError) as e:
+        raise RpwdError(f"{run_dir} holds an unreadable record ({type(e).__name__}: {str(e).splitlines()[0]})")
+    if not isinstance(rec["config"], dict) or rec["config"].get("method") not in METHODS:
+        raise RpwdError(f"{run_dir}/config.yaml is not a run's resolved config")
+    return rec
+
+
+def compare_runs(run: str | Path, against: str | Path) -> dict:
+    """Does `run` reproduce `against` (a committed record in results/runs/, say)? Every value metrics.jsonl logs but
+    the wall clock, row by row, and every value of both eval.json files but the run's path. The kit's claim is
+    bit-equality under one seed on one kind of CPU: other threads or another CPU's kernels change the reduction
+    order, and bf16 against fp32 is another draw, so both machines come back beside the answer."""
+    a, b = _run_record(resolve(run)), _run_record(resolve(against))
+    ignore = {"out", "teacher"} | OTHER_TASK_KEYS[b["config"]["task"]] | unread_method_keys(METHODS[b["config"]["method"]])
+    res = {"config_diff": config_diff(flatten(b["config"]), flatten(a["config"]), ignore),
+           "rows": [len(a["rows"]), len(b["rows"])], "values": 0, "differ": 0, "first": None, "eval": False,
+           "machines": [machine_label(a["argv"]) + f", torch {a['argv'].get('machine', {}).get('torch', '?')}",
+                        machine_label(b["argv"]) + f", torch {b['argv'].get('machine', {}).get('torch', '?')}"]}
+    pairs = [(f"env step {ra.get('step')}", ra, rb) for ra, rb in zip(a["rows"], b["rows"])]
+    if a["eval"] is not None and b["eval"] is not None:
+        pairs.append(("eval.json", flatten(a["eval"]), flatten(b["eval"])))
+        res["eval"] = True
+    for where, ra, rb in pairs:
+        for k in sorted((set(ra) | set(rb)) - {"wall_s", "run"}):
+            res["values"] += 1
+            if ra.get(k) != rb.get(k):
+                res["differ"] += 1
+                res["first"] = res["first"] or f"{where}, {k}: {ra.get(k)} against {rb.get(k)}"
+    res["same"] = res["differ"] == 0 and res["rows"][0] == res["rows"][1] and not res["config_diff"]
+    return res
 
 
 def plot_run(run_dir: str | Path) -> Path:
@@ -3679,7 +3726,7 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-STAGES = ("teacher", "student", "eval", "report", "matrix", "render", "bench", "explore", "notebook")
+STAGES = ("teacher", "student", "eval", "compare", "report", "matrix", "render", "bench", "explore", "notebook")
 STUDENT_METHODS = tuple(m for m in METHODS if m != "dense")
 
 
@@ -3689,7 +3736,8 @@ def parse_args(argv=None):
     p.add_argument("--task", default=None, choices=TASKS, help="default lane (explore: both)")
     p.add_argument("--method", default=None, help=f"student method: {', '.join(STUDENT_METHODS)} (default sparse_d)")
     p.add_argument("--split", default=None, choices=SPLITS + ("both",), help="render: train; eval: both")
-    p.add_argument("--run", default=None, help="eval: the run directory")
+    p.add_argument("--run", default=None, help="eval, compare: the run directory")
+    p.add_argument("--against", default=None, help="compare: the run or committed record (results/runs/...) to match")
     p.add_argument("--episodes", type=int, default=None,
                    help="eval: episodes per split (default: every route 5 times); explore: per task and split (300)")
     p.add_argument("--video", action="store_true", help="eval: also write an MP4 of BEV frames beside reconstructions")
@@ -3753,6 +3801,22 @@ def main(argv=None) -> int:
             if args.video:
                 print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
             print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")
+        elif args.stage == "compare":
+            if not args.run or not args.against:
+                raise RpwdError("--stage compare needs --run DIR and --against DIR (e.g. results/runs/lane/sparse/seed0)")
+            res = compare_runs(args.run, args.against)
+            what = f"{res['values']} values of {res['rows'][0]} metrics rows" + (" and eval.json" if res["eval"] else "")
+            if res["same"]:
+                print(f"same: all {what} equal (the wall clock aside)")
+            else:
+                print("differ: " + "; ".join(
+                    ([f"config {', '.join(res['config_diff'])}"] if res["config_diff"] else [])
+                    + ([f"{res['rows'][0]} metrics rows against {res['rows'][1]}"] if res["rows"][0] != res["rows"][1] else [])
+                    + ([f"{res['differ']} of {what}, first at {res['first']}"] if res["differ"] else [])))
+            print(f"  run:     {res['machines'][0]}\n  against: {res['machines'][1]}")
+            if not res["same"] and res["machines"][0] != res["machines"][1]:
+                print("  (another CPU, precision, thread count or torch: another draw, not a fault)")
+            return 0 if res["same"] else 1
         elif args.stage == "report":
             out = args.out or "results"
             report(args.runs, out)

@@ -467,6 +467,9 @@ def test_route_table_documents_every_route():
     (["--stage", "render", "--set", "env.bev_sise=32"], "bev_size"),
     (["--stage", "render", "--preset", "huge"], "smoke"),
     (["--stage", "dance"], "render"),
+    (["--stage", "compare", "--run", "runs"], "--against"),
+    (["--stage", "compare", "--run", "/nonexistent/run", "--against", "results/runs/lane/sparse/seed0"],
+     "not a run directory"),
 ])
 def test_cli_bad_input_is_one_line(args, needle):
     r = cli(*args)
@@ -1189,6 +1192,40 @@ def test_resume_after_kill(tmp_path):
     assert "train.env_steps=2000" in meta["argv"] and [m["at_env_step"] for m in meta["resumed"]] == [step]
     assert "train.env_steps=400" in meta["resumed"][0]["argv"]
     assert yaml.safe_load((rd / "config.yaml").read_text())["train"]["env_steps"] == 400
+
+
+def test_compare_finds_a_reproduced_run_and_the_first_value_that_differs(smoke_teacher, tmp_path):
+    """--stage compare: a record of a run (its files less the checkpoint, as results/runs/ keeps them) is the same
+    run, the wall clock aside. One loss off in its last bit, a changed knob or a missing row makes it differ, named,
+    with exit code 1."""
+    rd = smoke_teacher / "lane" / "dense" / "seed0"
+    rec = tmp_path / "record"
+    rec.mkdir()
+    for f in ("config.yaml", "argv.json", "metrics.jsonl"):
+        shutil.copy(rd / f, rec / f)
+    rows = rpwd.metrics_rows(rec)
+    write_rows = lambda rs: (rec / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rs))
+    rows[-1]["wall_s"] += 5.0  # another machine's clock
+    write_rows(rows)
+    r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec))
+    assert r.returncode == 0 and r.stdout.startswith("same:"), r.stdout + r.stderr
+    row = next(r for r in reversed(rows) if "wm/image" in r)
+    row["wm/image"] = math.nextafter(row["wm/image"], math.inf)
+    write_rows(rows)
+    res = rpwd.compare_runs(rd, rec)
+    assert not res["same"] and res["differ"] == 1 and f"env step {row['step']}, wm/image" in res["first"]
+    r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec))
+    assert r.returncode == 1 and r.stdout.startswith("differ:") and "wm/image" in r.stdout, r.stdout + r.stderr
+    write_rows(rows[:-1])
+    assert rpwd.compare_runs(rd, rec)["rows"] == [len(rows), len(rows) - 1]
+    cfg = yaml.safe_load((rec / "config.yaml").read_text())
+    cfg["train"]["wm_lr"] *= 2
+    cfg["distill"]["post_deter"] = 0.5  # a knob the teacher never reads is no difference
+    (rec / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert rpwd.compare_runs(rd, rec)["config_diff"] == ["train.wm_lr"]
+    (rec / "metrics.jsonl").write_text('{"step": 1000, "wm/ima')  # a record cut short: one line, exit 2
+    r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "unreadable record" in r.stderr
 
 
 def test_resume_checks_only_the_knobs_that_touch_the_run(smoke_teacher):
