@@ -1216,13 +1216,17 @@ def test_compare_finds_a_reproduced_run_and_the_first_value_that_differs(smoke_t
     assert not res["same"] and res["differ"] == 1 and f"env step {row['step']}, wm/image" in res["first"]
     r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec))
     assert r.returncode == 1 and r.stdout.startswith("differ:") and "wm/image" in r.stdout, r.stdout + r.stderr
+    row["wm/image"] = math.nextafter(row["wm/image"], -math.inf)  # back to equal
     write_rows(rows[:-1])
-    assert rpwd.compare_runs(rd, rec)["rows"] == [len(rows), len(rows) - 1]
+    res = rpwd.compare_runs(rd, rec)
+    assert not res["same"] and res["differ"] == 0 and res["rows"] == [len(rows), len(rows) - 1]
+    write_rows(rows)
     cfg = yaml.safe_load((rec / "config.yaml").read_text())
     cfg["train"]["wm_lr"] *= 2
     cfg["distill"]["post_deter"] = 0.5  # a knob the teacher never reads is no difference
     (rec / "config.yaml").write_text(yaml.safe_dump(cfg))
-    assert rpwd.compare_runs(rd, rec)["config_diff"] == ["train.wm_lr"]
+    res = rpwd.compare_runs(rd, rec)
+    assert not res["same"] and res["differ"] == 0 and res["config_diff"] == ["train.wm_lr"]
     (rec / "metrics.jsonl").write_text('{"step": 1000, "wm/ima')  # a record cut short: one line, exit 2
     r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "unreadable record" in r.stderr
