@@ -2857,10 +2857,10 @@ def compare_runs(run: str | Path, against: str | Path) -> dict:
     order, and bf16 against fp32 is another draw, so both machines come back beside the answer."""
     a, b = _run_record(resolve(run)), _run_record(resolve(against))
     ignore = {"out", "teacher"} | OTHER_TASK_KEYS[b["config"]["task"]] | unread_method_keys(METHODS[b["config"]["method"]])
+    machine = lambda argv: machine_label(argv) + f", torch {argv.get('machine', {}).get('torch', '?')}"
     res = {"config_diff": config_diff(flatten(b["config"]), flatten(a["config"]), ignore),
            "rows": [len(a["rows"]), len(b["rows"])], "values": 0, "differ": 0, "first": None, "eval": False,
-           "machines": [machine_label(a["argv"]) + f", torch {a['argv'].get('machine', {}).get('torch', '?')}",
-                        machine_label(b["argv"]) + f", torch {b['argv'].get('machine', {}).get('torch', '?')}"]}
+           "machines": [machine(a["argv"]), machine(b["argv"])]}
     pairs = [(f"env step {ra.get('step')}", ra, rb) for ra, rb in zip(a["rows"], b["rows"])]
     if a["eval"] is not None and b["eval"] is not None:
         pairs.append(("eval.json", flatten(a["eval"]), flatten(b["eval"])))
