@@ -2193,10 +2193,12 @@ def unread_method_keys(mc: MethodConfig) -> set[str]:
     return set().union(*METHOD_READS.values()) - read
 
 
-def flatten(d: dict, prefix: str = "") -> dict:
+def flatten(d: dict | list, prefix: str = "", lists: bool = False) -> dict:
+    """{"a": {"b": 1}} -> {"a.b": 1}; with lists=True a list's items too, by index ({"a": [5]} -> {"a.0": 5})."""
     out = {}
-    for k, v in d.items():
-        out.update(flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    for k, v in (enumerate(d) if isinstance(d, list) else d.items()):
+        deeper = isinstance(v, dict) or (lists and isinstance(v, list))
+        out.update(flatten(v, f"{prefix}{k}.", lists) if deeper else {f"{prefix}{k}": v})
     return out
 
 
@@ -2514,6 +2516,9 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
     command = {"argv": argv if argv is not None else sys.argv, "machine": machine_info(), "code": code_version(),
                "precision": precision_info(tr.bf16, cfg.device),  # argv.json's record of this command
+               # how fast this guest was as the command began (and, added at the end, as it finished): the same
+               # arithmetic ran at 0.40-1.77x its recorded wall clock on one kind of guest, so a time needs it
+               "guest_gflop_s": bench_matmul(repeats=3)["gflop_per_s"],
                **({"teacher": teacher.source} if teacher is not None else {})}
     if ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
@@ -2674,6 +2679,12 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     prog.close()
     st["wall"], st["finished"] = wall0 + time.time() - t_start, True
     checkpoint()
+    try:  # the guest's speed as the command ended, beside its reading at the start
+        meta = json.loads((rd / "argv.json").read_text())
+        (meta["resumed"][-1] if meta.get("resumed") else meta)["guest_gflop_s_end"] = bench_matmul(repeats=3)["gflop_per_s"]
+        write_text_atomic(rd / "argv.json", json.dumps(meta, indent=2))
+    except (OSError, ValueError):  # argv.json removed or edited by hand during the run: the run itself is done
+        pass
     print(f"{label}: finished {st['step']} env steps, {st['updates']} updates in {st['wall']:.0f}s -> {rd}")
     return rd
 
@@ -2863,7 +2874,8 @@ def compare_runs(run: str | Path, against: str | Path) -> dict:
            "machines": [machine(a["argv"]), machine(b["argv"])]}
     pairs = [(f"env step {ra.get('step')}", ra, rb) for ra, rb in zip(a["rows"], b["rows"])]
     if a["eval"] is not None and b["eval"] is not None:
-        pairs.append(("eval.json", flatten(a["eval"]), flatten(b["eval"])))
+        # episode by episode: a difference is named by its split, list, episode index and value
+        pairs.append(("eval.json", flatten(a["eval"], lists=True), flatten(b["eval"], lists=True)))
         res["eval"] = True
     for where, ra, rb in pairs:
         for k in sorted((set(ra) | set(rb)) - {"wall_s", "run"}):
@@ -3102,7 +3114,8 @@ def machine_label(argv_json: dict) -> str:
 def train_wall_clock(runs: str | Path) -> tuple[dict, dict]:
     """wall[task][method] = {seed: training wall clock in s} of every evaluated run: the last `wall_s` of its
     metrics.jsonl (it includes any time the process was stopped, and not the evaluation); and
-    machines[machine_label] = runs timed on it, from each run's argv.json."""
+    machines[machine_label] = {"runs": runs timed on it, "gflop_s": the guest's matmul GFLOP/s each recorded as
+    it began and finished (argv.json, every command of a resumed run)}."""
     wall: dict = {}
     machines: dict = {}
     order = {m: i for i, m in enumerate(METHOD_NAMES)}
@@ -3112,8 +3125,12 @@ def train_wall_clock(runs: str | Path) -> tuple[dict, dict]:
             task, method, seed = ev.parts[-4], ev.parts[-3], ev.parts[-2]
             wall.setdefault(task, {}).setdefault(method, {})[seed] = max(r["wall_s"] for r in rows)
             argv = ev.parent / "argv.json"
-            label = machine_label(json.loads(argv.read_text())) if argv.exists() else "unknown machine (no argv.json)"
-            machines[label] = machines.get(label, 0) + 1
+            meta = json.loads(argv.read_text()) if argv.exists() else {}
+            label = machine_label(meta) if meta else "unknown machine (no argv.json)"
+            entry = machines.setdefault(label, {"runs": 0, "gflop_s": []})
+            entry["runs"] += 1
+            entry["gflop_s"] += [c[k] for c in [meta, *meta.get("resumed", [])]
+                                 for k in ("guest_gflop_s", "guest_gflop_s_end") if k in c]
     return wall, machines
 
 
@@ -3146,7 +3163,11 @@ def wall_clock_table(wall: dict, machines: dict, log: dict | None = None) -> str
                        f"{sum(seeds.values()) / 3600:.2f} |")
     total = [v for methods in wall.values() for seeds in methods.values() for v in seeds.values()]
     out.append(f"\nAll {len(total)} runs: {sum(total) / 3600:.2f} h of training wall clock, timed on:\n")
-    out += [f"- {label}: {n} run(s)" for label, n in machines.items()]
+    for label, m in machines.items():
+        speed = (f"; the guest's fp32 matmul (2048², at the runs' threads) read {min(m['gflop_s']):.0f}–"
+                 f"{max(m['gflop_s']):.0f} GFLOP/s as they began and ended" if m["gflop_s"] else
+                 "; the guest's speed not recorded (runs from before the kit recorded it)")
+        out.append(f"- {label}: {m['runs']} run(s){speed}")
     if log:
         out.append(f"\nThe matrix's log (`matrix_log.jsonl`, training and evaluation): {log['cells']} cell run(s), "
                    f"{log['sum_h']:.2f} h summed over cells, {log['busy_h']:.2f} h with at least one cell running "
@@ -3512,7 +3533,8 @@ def count_gflop(fn) -> float:
 def bench_matmul(n: int = 2048, repeats: int = 5) -> dict:
     """GFLOP/s of one large fp32 matmul at the torch threads set now: the CPU's ceiling for the dense work
     that an update is made of, so an update's GFLOP/s says how much of the machine it uses."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+    g = torch.Generator().manual_seed(0)  # its own stream: a training run's draws stay as they were
+    a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
     t = _median_time(lambda: a @ b, repeats)
     return {"n": n, "threads": torch.get_num_threads(), "gflop_per_s": round(2 * n ** 3 / t / 1e9, 1)}
 

@@ -1031,7 +1031,8 @@ def test_report_aggregates_across_seeds(tmp_path):
     _fake_run(runs, "lane", "sparse", 0, 10.0, 0.0)
     (runs / "lane" / "sparse" / "seed0" / "checkpoint.pt").write_bytes(b"big")
     (runs / "lane" / "sparse" / "seed0" / "argv.json").write_text(json.dumps(
-        {"machine": {"cpu_model": "Test Xeon", "cpu_bf16_flags": [], "torch_threads": 1}, "precision": {"bf16": False}}))
+        {"machine": {"cpu_model": "Test Xeon", "cpu_bf16_flags": [], "torch_threads": 1}, "precision": {"bf16": False},
+         "guest_gflop_s": 90.0, "resumed": [{"guest_gflop_s": 60.0, "guest_gflop_s_end": 120.0}]}))
     with open(runs / "lane" / "sparse" / "seed0" / "metrics.jsonl", "a") as f:  # two updates' actor logs
         f.write("\n" + "\n".join(json.dumps({"step": s, "ac/entropy": e, "ac/return_scale": r})
                                    for s, e, r in ((150, 2.2, 1.0), (200, 1.8, 3.5))))
@@ -1073,8 +1074,10 @@ def test_report_aggregates_across_seeds(tmp_path):
     # and 3600 s -> 40 ± 16.3 min; with sparse and dense (1200 s each) all 5 runs 2.67 h
     assert "| lane | Sparse + D (ours) | 3 | 40.0 ± 16.3 | 2.00 |" in md and "All 5 runs: 2.67 h" in md
     # ... and the machines those timings came from, each with its bf16 units and precision
-    assert "- Test Xeon, no bf16 units, fp32, 1 torch thread(s): 1 run(s)" in md
-    assert "- unknown machine (no argv.json): 4 run(s)" in md
+    # ... with the guest's speed each command recorded as it began and ended (a killed one: no end reading)
+    assert "- Test Xeon, no bf16 units, fp32, 1 torch thread(s): 1 run(s); the guest's fp32 matmul" in md
+    assert "read 60–120 GFLOP/s as they began and ended" in md
+    assert "- unknown machine (no argv.json): 4 run(s); the guest's speed not recorded" in md
     assert "| lane | Sparse + D (ours) | 2 | 90.00 ± 10.00 | 45.00 ± 5.00 | 50.00 ± 10.00 | 25.00 ± 5.00 |" in md
     assert "The matrix's log" not in md  # no matrix_log.jsonl: no line about it
 
@@ -1132,7 +1135,9 @@ def test_teacher_smoke_leaves_a_self_describing_run(smoke_teacher):
     assert rows and all("step" in r for r in rows) and any("eval/success" in r for r in rows)
     ck = torch.load(rd / "checkpoint.pt", map_location="cpu", weights_only=True)
     assert ck["state"]["finished"] and ck["state"]["step"] == 300
-    code = json.loads((rd / "argv.json").read_text())["code"]  # the commit behind the numbers
+    meta = json.loads((rd / "argv.json").read_text())
+    code = meta["code"]  # the commit behind the numbers
+    assert meta["guest_gflop_s"] > 0 and meta["guest_gflop_s_end"] > 0  # how fast the guest was, start and end
     assert isinstance(code["modified"], bool)
     if (Path(rpwd.__file__).parent / ".git").exists():
         assert re.fullmatch("[0-9a-f]{40}", code["commit"])
@@ -1191,24 +1196,33 @@ def test_resume_after_kill(tmp_path):
     meta = json.loads((rd / "argv.json").read_text())
     assert "train.env_steps=2000" in meta["argv"] and [m["at_env_step"] for m in meta["resumed"]] == [step]
     assert "train.env_steps=400" in meta["resumed"][0]["argv"]
+    # the guest's speed as each command began; as it ended only for the one that finished
+    assert meta["guest_gflop_s"] > 0 and "guest_gflop_s_end" not in meta and meta["resumed"][0]["guest_gflop_s_end"] > 0
     assert yaml.safe_load((rd / "config.yaml").read_text())["train"]["env_steps"] == 400
 
 
 def test_compare_finds_a_reproduced_run_and_the_first_value_that_differs(smoke_teacher, tmp_path):
     """--stage compare: a record of a run (its files less the checkpoint, as results/runs/ keeps them) is the same
-    run, the wall clock aside. One loss off in its last bit, a changed knob or a missing row makes it differ, named,
-    with exit code 1."""
-    rd = smoke_teacher / "lane" / "dense" / "seed0"
-    rec = tmp_path / "record"
-    rec.mkdir()
-    for f in ("config.yaml", "argv.json", "metrics.jsonl"):
-        shutil.copy(rd / f, rec / f)
+    run, the wall clock aside. One loss off in its last bit, one evaluation episode, a changed knob or a missing row
+    makes it differ, named, with exit code 1."""
+    rd, rec = tmp_path / "run", tmp_path / "record"
+    episodes = [{"route": "lane-train-0", "success": 1.0}, {"route": "lane-train-1", "success": 0.0}]
+    for d in (rd, rec):
+        d.mkdir()
+        for f in ("config.yaml", "argv.json", "metrics.jsonl"):
+            shutil.copy(smoke_teacher / "lane" / "dense" / "seed0" / f, d / f)
+        (d / "eval.json").write_text(json.dumps({"run": str(d), "splits": {"train": {"episodes": episodes}}}))
     rows = rpwd.metrics_rows(rec)
     write_rows = lambda rs: (rec / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rs))
     rows[-1]["wall_s"] += 5.0  # another machine's clock
     write_rows(rows)
     r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec))
     assert r.returncode == 0 and r.stdout.startswith("same:"), r.stdout + r.stderr
+    episodes[1]["success"] = 1.0  # the record's second episode met its goal: named by split, episode and key
+    (rec / "eval.json").write_text(json.dumps({"run": str(rec), "splits": {"train": {"episodes": episodes}}}))
+    res = rpwd.compare_runs(rd, rec)
+    assert not res["same"] and res["differ"] == 1 and res["first"] == "eval.json, splits.train.episodes.1.success: 0.0 against 1.0"
+    (rec / "eval.json").unlink()  # only one side evaluated: the rows alone are compared
     row = next(r for r in reversed(rows) if "wm/image" in r)
     row["wm/image"] = math.nextafter(row["wm/image"], math.inf)
     write_rows(rows)
