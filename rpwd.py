@@ -2948,10 +2948,19 @@ def void_reason(run_dir: str | Path) -> str | None:
     return None
 
 
+def run_roots(runs: str | Path) -> list[Path]:
+    """The folders that hold a report's runs: `runs`, and beside a report's records (<results>/runs) the void ones
+    it kept apart (<results>/void), so a report of its own records counts every run the first one did."""
+    runs = resolve(runs)
+    void = runs.parent / "void"
+    return [runs] + ([void] if runs.name == "runs" and void.is_dir() else [])
+
+
 def evaluated_runs(runs: str | Path) -> tuple[list[Path], dict[Path, str]]:
-    """Run dirs under runs/<task>/<method>/seed*/ with an eval.json: (the valid ones, {void one: reason})."""
+    """Run dirs under runs/<task>/<method>/seed*/ (and run_roots' void records) with an eval.json: (the valid
+    ones, {void one: reason})."""
     valid, void = [], {}
-    for ev in sorted(resolve(runs).glob("*/*/seed*/eval.json")):
+    for ev in sorted(ev for root in run_roots(runs) for ev in root.glob("*/*/seed*/eval.json")):
         why = void_reason(ev.parent)
         if why:
             void[ev.parent] = why
@@ -3119,7 +3128,8 @@ def train_wall_clock(runs: str | Path) -> tuple[dict, dict]:
     wall: dict = {}
     machines: dict = {}
     order = {m: i for i, m in enumerate(METHOD_NAMES)}
-    for ev in sorted(resolve(runs).glob("*/*/seed*/eval.json"), key=lambda p: (p.parts[-4], order.get(p.parts[-3], 99), p)):
+    evs = (ev for root in run_roots(runs) for ev in root.glob("*/*/seed*/eval.json"))
+    for ev in sorted(evs, key=lambda p: (p.parts[-4], order.get(p.parts[-3], 99), p.parts[-2], p)):
         rows = metrics_rows(ev.parent, "wall_s")
         if rows:
             task, method, seed = ev.parts[-4], ev.parts[-3], ev.parts[-2]
@@ -3273,7 +3283,7 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
             (out / "runs").mkdir(parents=True, exist_ok=True)
             shutil.copy2(runs / "matrix_log.jsonl", out / "runs" / "matrix_log.jsonl")
         for rd in valid + list(void):
-            dst = out / ("void" if rd in void else "runs") / rd.relative_to(runs)
+            dst = out / ("void" if rd in void else "runs") / Path(*rd.parts[-3:])  # <task>/<method>/seed<N>
             dst.mkdir(parents=True, exist_ok=True)
             for name in RUN_RECORD:
                 if (rd / name).exists():
@@ -3769,7 +3779,7 @@ def parse_args(argv=None):
     p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS),
                    help="matrix: only these methods (their teachers always run)")
     p.add_argument("--jobs", type=int, default=1, help="matrix: cells at once, each with cpu_count // jobs threads")
-    p.add_argument("--results", default="results", help="matrix: where its report goes (default results/ next to rpwd.py)")
+    p.add_argument("--results", default="results", help="matrix, report: where the report goes (default results/ next to rpwd.py)")
     p.add_argument("--route", type=int, default=0)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seed", type=int, default=0)
@@ -3840,7 +3850,7 @@ def main(argv=None) -> int:
                 print("  (another CPU, precision, thread count or torch: another draw, not a fault)")
             return 0 if res["same"] else 1
         elif args.stage == "report":
-            out = args.out or "results"
+            out = args.out or args.results
             report(args.runs, out)
             print(markdown_tables(json.loads((resolve(out) / "summary.json").read_text())))
             print(void_markdown(evaluated_runs(args.runs)[1]))

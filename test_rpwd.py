@@ -1080,6 +1080,12 @@ def test_report_aggregates_across_seeds(tmp_path):
     assert "- unknown machine (no argv.json): 4 run(s); the guest's speed not recorded" in md
     assert "| lane | Sparse + D (ours) | 2 | 90.00 ± 10.00 | 45.00 ± 5.00 | 50.00 ± 10.00 | 25.00 ± 5.00 |" in md
     assert "The matrix's log" not in md  # no matrix_log.jsonl: no line about it
+    # the report's own records (runs/ and the void ones kept apart in void/) give the same report again, through
+    # the CLI's --results as well
+    r = cli("--stage", "report", "--runs", str(tmp_path / "results" / "runs"), "--results", str(tmp_path / "again"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "again" / "tables.md").read_text() == md
+    assert (tmp_path / "again" / "summary.json").read_text() == (tmp_path / "results" / "summary.json").read_text()
 
 
 def test_matrix_hours_are_the_union_of_the_cells_not_their_sum(tmp_path):
