@@ -2546,17 +2546,17 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         # the run describes itself: config.yaml is what it now runs under (only resume-free keys can differ),
         # argv.json keeps the first command and adds each resuming one
         (rd / "config.yaml").write_text(cfg_yaml)
-        apath = rd / "argv.json"
         try:
-            meta = json.loads(apath.read_text())
+            meta = json.loads((rd / "argv.json").read_text())
         except (OSError, ValueError):  # missing or unreadable: the resuming command still gets recorded
             meta = {}
         meta.setdefault("resumed", []).append({**command, "at_env_step": st["step"]})
-        write_text_atomic(apath, json.dumps(meta, indent=2))
+        write_text_atomic(rd / "argv.json", json.dumps(meta, indent=2))
         print(f"{label}: resuming from {ckpt_path} at env step {st['step']}, update {st['updates']}")
     else:
         (rd / "config.yaml").write_text(cfg_yaml)
-        (rd / "argv.json").write_text(json.dumps(command, indent=2))
+        meta = command
+        (rd / "argv.json").write_text(json.dumps(meta, indent=2))
         (rd / "metrics.jsonl").write_text("")
         if teacher is not None and mc.init_from_teacher:  # ablation: start from the teacher's world model,
             sd = {k: v for k, v in teacher.wm.state_dict().items() if not k.startswith("reward.")}
@@ -2679,12 +2679,9 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     prog.close()
     st["wall"], st["finished"] = wall0 + time.time() - t_start, True
     checkpoint()
-    try:  # the guest's speed as the command ended, beside its reading at the start
-        meta = json.loads((rd / "argv.json").read_text())
-        (meta["resumed"][-1] if meta.get("resumed") else meta)["guest_gflop_s_end"] = bench_matmul(repeats=3)["gflop_per_s"]
-        write_text_atomic(rd / "argv.json", json.dumps(meta, indent=2))
-    except (OSError, ValueError):  # argv.json removed or edited by hand during the run: the run itself is done
-        pass
+    # the guest's speed as this command ended, beside its reading at the start (meta: argv.json as written above)
+    (meta["resumed"][-1] if meta.get("resumed") else meta)["guest_gflop_s_end"] = bench_matmul(repeats=3)["gflop_per_s"]
+    write_text_atomic(rd / "argv.json", json.dumps(meta, indent=2))
     print(f"{label}: finished {st['step']} env steps, {st['updates']} updates in {st['wall']:.0f}s -> {rd}")
     return rd
 
@@ -2948,19 +2945,19 @@ def void_reason(run_dir: str | Path) -> str | None:
     return None
 
 
-def run_roots(runs: str | Path) -> list[Path]:
-    """The folders that hold a report's runs: `runs`, and beside a report's records (<results>/runs) the void ones
-    it kept apart (<results>/void), so a report of its own records counts every run the first one did."""
+def eval_files(runs: str | Path) -> list[Path]:
+    """Every <task>/<method>/seed*/eval.json under `runs`, and, beside a report's records (<results>/runs), under
+    the void ones it kept apart (<results>/void), so a report of its own records counts every run the first did."""
     runs = resolve(runs)
     void = runs.parent / "void"
-    return [runs] + ([void] if runs.name == "runs" and void.is_dir() else [])
+    roots = [runs] + ([void] if runs.name == "runs" and void.is_dir() else [])
+    return [ev for root in roots for ev in root.glob("*/*/seed*/eval.json")]
 
 
 def evaluated_runs(runs: str | Path) -> tuple[list[Path], dict[Path, str]]:
-    """Run dirs under runs/<task>/<method>/seed*/ (and run_roots' void records) with an eval.json: (the valid
-    ones, {void one: reason})."""
+    """Run dirs with an eval.json (eval_files): (the valid ones, {void one: reason})."""
     valid, void = [], {}
-    for ev in sorted(ev for root in run_roots(runs) for ev in root.glob("*/*/seed*/eval.json")):
+    for ev in sorted(eval_files(runs)):
         why = void_reason(ev.parent)
         if why:
             void[ev.parent] = why
@@ -3128,8 +3125,7 @@ def train_wall_clock(runs: str | Path) -> tuple[dict, dict]:
     wall: dict = {}
     machines: dict = {}
     order = {m: i for i, m in enumerate(METHOD_NAMES)}
-    evs = (ev for root in run_roots(runs) for ev in root.glob("*/*/seed*/eval.json"))
-    for ev in sorted(evs, key=lambda p: (p.parts[-4], order.get(p.parts[-3], 99), p.parts[-2], p)):
+    for ev in sorted(eval_files(runs), key=lambda p: (p.parts[-4], order.get(p.parts[-3], 99), p.parts[-2], p)):
         rows = metrics_rows(ev.parent, "wall_s")
         if rows:
             task, method, seed = ev.parts[-4], ev.parts[-3], ev.parts[-2]
