@@ -1431,6 +1431,8 @@ def test_eval_stage_and_video(smoke_teacher):
 
 def test_evaluation_reports_the_critics_calibration():
     cfg = smoke_cfg(train__gamma=0.9)
+    # its own seed: from whatever state earlier tests leave, about 1 init in 20 gives a critic with |V(s0)| < 1e-3
+    torch.manual_seed(0)
     agent = rpwd.Agent(cfg)
     with torch.no_grad():  # a critic that is not flat: its value depends on the state
         agent.critic[-1].weight.normal_(0.0, 0.5)
