@@ -44,6 +44,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import shutil
 import subprocess
@@ -2858,28 +2859,41 @@ def _run_record(run_dir: Path) -> dict:
     return rec
 
 
-def compare_runs(run: str | Path, against: str | Path) -> dict:
+def compare_runs(run: str | Path, against: str | Path, rtol: float = 0.0) -> dict:
     """Does `run` reproduce `against` (a committed record in results/runs/, say)? Every value metrics.jsonl logs but
     the wall clock, row by row, and every value of both eval.json files but the run's path. The kit's claim is
     bit-equality under one seed on one kind of CPU: other threads or another CPU's kernels change the reduction
-    order, and bf16 against fp32 is another draw, so both machines come back beside the answer."""
+    order, and bf16 against fp32 is another draw, so both machines come back beside the answer. Numbers within
+    `rtol` of each other (relative) count as equal; either way the largest relative difference and the keys that
+    differ come back, so last-bit rounding (the env's float64 sums on another CPU, say) reads apart from a run
+    that went another way."""
     a, b = _run_record(resolve(run)), _run_record(resolve(against))
     ignore = {"out", "teacher"} | OTHER_TASK_KEYS[b["config"]["task"]] | unread_method_keys(METHODS[b["config"]["method"]])
     machine = lambda argv: machine_label(argv) + f", torch {argv.get('machine', {}).get('torch', '?')}"
     res = {"config_diff": config_diff(flatten(b["config"]), flatten(a["config"]), ignore),
            "rows": [len(a["rows"]), len(b["rows"])], "values": 0, "differ": 0, "first": None, "eval": False,
-           "machines": [machine(a["argv"]), machine(b["argv"])]}
+           "machines": [machine(a["argv"]), machine(b["argv"])], "max_rel": 0.0, "max_rel_at": None, "keys": set()}
     pairs = [(f"env step {ra.get('step')}", ra, rb) for ra, rb in zip(a["rows"], b["rows"])]
     if a["eval"] is not None and b["eval"] is not None:
         # episode by episode: a difference is named by its split, list, episode index and value
         pairs.append(("eval.json", flatten(a["eval"], lists=True), flatten(b["eval"], lists=True)))
         res["eval"] = True
+    number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
     for where, ra, rb in pairs:
         for k in sorted((set(ra) | set(rb)) - {"wall_s", "run"}):
             res["values"] += 1
-            if ra.get(k) != rb.get(k):
+            x, y = ra.get(k), rb.get(k)
+            if x == y:
+                continue
+            rel = abs(x - y) / max(abs(x), abs(y)) if number(x) and number(y) else math.inf
+            rel = math.inf if math.isnan(rel) else rel  # a NaN on either side is no rounding
+            if rel > res["max_rel"] or res["max_rel_at"] is None:
+                res["max_rel"], res["max_rel_at"] = rel, f"{where}, {k}"
+            if rel > rtol:
                 res["differ"] += 1
-                res["first"] = res["first"] or f"{where}, {k}: {ra.get(k)} against {rb.get(k)}"
+                res["first"] = res["first"] or f"{where}, {k}: {x} against {y}"
+                res["keys"].add(re.sub(r"\.\d+\.", ".*.", k))  # eval.json's episodes by list, not index
+    res["keys"] = sorted(res["keys"])
     res["same"] = res["differ"] == 0 and res["rows"][0] == res["rows"][1] and not res["config_diff"]
     return res
 
@@ -3108,12 +3122,18 @@ def markdown_tables(summary: dict) -> str:
     return "\n".join(out)
 
 
+def cpu_name(m: dict) -> str:
+    """machine_info()'s CPU as a name: its model name and, where recorded, its CPUID family and model."""
+    cpuid = f" (CPUID family {m['cpu_family']} model {m['cpu_model_id']})" if m.get("cpu_family") else ""
+    return m.get("cpu_model", "unknown CPU") + cpuid
+
+
 def machine_label(argv_json: dict) -> str:
     """One line naming the CPU a run timed on, whether it has bf16 units, the precision and threads it ran."""
     m, pr = argv_json.get("machine", {}), argv_json.get("precision", {})
     flags = m.get("cpu_bf16_flags") or []
     units = f"bf16 units ({', '.join(flags)})" if flags else "no bf16 units"
-    return (f"{m.get('cpu_model', 'unknown CPU')}, {units}, {'bf16' if pr.get('bf16') else 'fp32'}, "
+    return (f"{cpu_name(m)}, {units}, {'bf16' if pr.get('bf16') else 'fp32'}, "
             f"{m.get('torch_threads', '?')} torch thread(s)")
 
 
@@ -3668,7 +3688,7 @@ def bench_markdown(result: dict) -> str:
     """results/bench/bench.md: the bench's tables as the README quotes them, with the machine they ran on."""
     m, pr = result["machine"], result["precision"]
     flags = ", ".join(pr["cpu_bf16_flags"]) or "none"
-    out = [f"# `{result['command']}`\n", f"Machine: {m['cpu_model']}, {m['cpus']} CPUs, torch {m['torch']} (capability "
+    out = [f"# `{result['command']}`\n", f"Machine: {cpu_name(m)}, {m['cpus']} CPUs, torch {m['torch']} (capability "
            f"{m['torch_capability']}), {m['date']}. CPU bf16 flags: {flags}; `train.bf16: {pr['bf16_setting']}` runs "
            f"**{'bf16' if pr['bf16'] else 'fp32'}** here.\n",
            f"Env (sim + BEV, random actions with resets, median of {result['env']['repeats']} interleaved repeats of "
@@ -3695,10 +3715,13 @@ def bench_markdown(result: dict) -> str:
 def machine_info() -> dict:
     import platform
     import torch
-    model = next((l.split(":", 1)[1].strip() for l in Path("/proc/cpuinfo").read_text().splitlines()
-                  if l.startswith("model name")), "") if Path("/proc/cpuinfo").exists() else ""
+    # a VM's CPU is often named only "AMD EPYC": CPUID's family and model tell its generation apart (25/17 is
+    # Zen 4, 26/2 Zen 5), and two generations can round the same run differently
+    info = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
+    field = lambda name: next((l.split(":", 1)[1].strip() for l in info if l.split(":")[0].strip() == name), "")
     return {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "cpu_model": model,
+            "processor": platform.processor() or platform.machine(), "cpu_model": field("model name"),
+            "cpu_family": field("cpu family"), "cpu_model_id": field("model"),
             "cpu_bf16_flags": sorted(cpu_flags() & set(BF16_CPU_FLAGS)), "torch": torch.__version__,
             "torch_capability": torch.backends.cpu.get_cpu_capability(), "torch_threads": torch.get_num_threads(),
             "date": time.strftime("%Y-%m-%d")}
@@ -3766,6 +3789,7 @@ def parse_args(argv=None):
     p.add_argument("--split", default=None, choices=SPLITS + ("both",), help="render: train; eval: both")
     p.add_argument("--run", default=None, help="eval, compare: the run directory")
     p.add_argument("--against", default=None, help="compare: the run or committed record (results/runs/...) to match")
+    p.add_argument("--rtol", type=float, default=0.0, help="compare: numbers this close (relative) count as equal (default 0: bit for bit)")
     p.add_argument("--episodes", type=int, default=None,
                    help="eval: episodes per split (default: every route 5 times); explore: per task and split (300)")
     p.add_argument("--video", action="store_true", help="eval: also write an MP4 of BEV frames beside reconstructions")
@@ -3832,15 +3856,22 @@ def main(argv=None) -> int:
         elif args.stage == "compare":
             if not args.run or not args.against:
                 raise RpwdError("--stage compare needs --run DIR and --against DIR (e.g. results/runs/lane/sparse/seed0)")
-            res = compare_runs(args.run, args.against)
+            if not args.rtol >= 0:
+                raise RpwdError(f"--rtol must be a relative difference >= 0, got {args.rtol}")
+            res = compare_runs(args.run, args.against, args.rtol)
             what = f"{res['values']} values of {res['rows'][0]} metrics rows" + (" and eval.json" if res["eval"] else "")
+            largest = (f"; largest relative difference {res['max_rel']:.2g} ({res['max_rel_at']})"
+                       if res["max_rel_at"] else "")
             if res["same"]:
-                print(f"same: all {what} equal (the wall clock aside)")
+                print(f"same: all {what} equal (the wall clock aside)" if not res["max_rel_at"] else
+                      f"same to {args.rtol:g} relative: all {what} (the wall clock aside){largest}")
             else:
                 print("differ: " + "; ".join(
                     ([f"config {', '.join(res['config_diff'])}"] if res["config_diff"] else [])
                     + ([f"{res['rows'][0]} metrics rows against {res['rows'][1]}"] if res["rows"][0] != res["rows"][1] else [])
-                    + ([f"{res['differ']} of {what}, first at {res['first']}"] if res["differ"] else [])))
+                    + ([f"{res['differ']} of {what}, first at {res['first']}"] if res["differ"] else [])) + largest)
+                if res["keys"]:
+                    print(f"  in {len(res['keys'])} key(s): {', '.join(res['keys'][:12])}" + (", ..." if len(res["keys"]) > 12 else ""))
             print(f"  run:     {res['machines'][0]}\n  against: {res['machines'][1]}")
             if not res["same"] and res["machines"][0] != res["machines"][1]:
                 print("  (another CPU, precision, thread count or torch: another draw, not a fault)")

@@ -493,7 +493,7 @@ def test_cli_render_and_bench(tmp_path):
               "agent": [rpwd.bench_agent_one("smoke", repeats=1)], "matmul": rpwd.bench_matmul(256, 1)}
     md = rpwd.bench_markdown(result)
     ran = "bf16" if rpwd.use_bf16("auto") else "fp32"
-    assert f"runs **{ran}** here" in md and rpwd.machine_info()["cpu_model"] in md
+    assert f"runs **{ran}** here" in md and rpwd.cpu_name(rpwd.machine_info()) in md
     a = result["agent"][0]
     assert f"| smoke | 4x8 | auto -> {ran} | {a['full_update_s']} | {a['update_gflop']} | {a['update_gflop_per_s']} |" in md
     assert a["update_gflop"] > 0 and result["matmul"]["gflop_per_s"] > 0
@@ -1043,6 +1043,9 @@ def test_report_aggregates_across_seeds(tmp_path):
     ev_path.write_text(json.dumps(ev))
     _fake_run(runs, "lane", "sparse_d", 2, 0.0, 0.0, train_success=(0.0, 0.0))  # never met its goal: void
     _fake_run(runs, "lane", "dense", 0, 0.0, 0.0, train_success=(0.0, 0.0))  # a dense run is never void
+    (runs / "lane" / "dense" / "seed0" / "argv.json").write_text(json.dumps(  # a VM's CPU named by CPUID too
+        {"machine": {"cpu_model": "AMD EPYC", "cpu_family": "26", "cpu_model_id": "2", "cpu_bf16_flags": ["avx512_bf16"],
+                     "torch_threads": 2}, "precision": {"bf16": True}}))
     summary = rpwd.report(runs, tmp_path / "results")
     assert summary["lane"]["dense"]["seen"]["n_seeds"] == 1
     node = summary["lane"]["sparse_d"]
@@ -1077,7 +1080,8 @@ def test_report_aggregates_across_seeds(tmp_path):
     # ... with the guest's speed each command recorded as it began and ended (a killed one: no end reading)
     assert "- Test Xeon, no bf16 units, fp32, 1 torch thread(s): 1 run(s); the guest's fp32 matmul" in md
     assert "read 60–120 GFLOP/s as they began and ended" in md
-    assert "- unknown machine (no argv.json): 4 run(s); the guest's speed not recorded" in md
+    assert "- unknown machine (no argv.json): 3 run(s); the guest's speed not recorded" in md
+    assert "- AMD EPYC (CPUID family 26 model 2), bf16 units (avx512_bf16), bf16, 2 torch thread(s): 1 run(s)" in md
     assert "| lane | Sparse + D (ours) | 2 | 90.00 ± 10.00 | 45.00 ± 5.00 | 50.00 ± 10.00 | 25.00 ± 5.00 |" in md
     assert "The matrix's log" not in md  # no matrix_log.jsonl: no line about it
     # the report's own records (runs/ and the void ones kept apart in void/) give the same report again, through
@@ -1228,14 +1232,23 @@ def test_compare_finds_a_reproduced_run_and_the_first_value_that_differs(smoke_t
     (rec / "eval.json").write_text(json.dumps({"run": str(rec), "splits": {"train": {"episodes": episodes}}}))
     res = rpwd.compare_runs(rd, rec)
     assert not res["same"] and res["differ"] == 1 and res["first"] == "eval.json, splits.train.episodes.1.success: 0.0 against 1.0"
+    assert res["keys"] == ["splits.train.episodes.*.success"] and res["max_rel"] == 1.0
     (rec / "eval.json").unlink()  # only one side evaluated: the rows alone are compared
     row = next(r for r in reversed(rows) if "wm/image" in r)
     row["wm/image"] = math.nextafter(row["wm/image"], math.inf)
     write_rows(rows)
     res = rpwd.compare_runs(rd, rec)
     assert not res["same"] and res["differ"] == 1 and f"env step {row['step']}, wm/image" in res["first"]
+    assert res["keys"] == ["wm/image"] and 0 < res["max_rel"] < 1e-15 and res["max_rel_at"] == f"env step {row['step']}, wm/image"
     r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec))
     assert r.returncode == 1 and r.stdout.startswith("differ:") and "wm/image" in r.stdout, r.stdout + r.stderr
+    assert "largest relative difference" in r.stdout and "in 1 key(s): wm/image" in r.stdout
+    # rounding in the last bit is within a tolerance the user names, and the largest difference is still shown
+    assert rpwd.compare_runs(rd, rec, rtol=1e-12)["same"] and not rpwd.compare_runs(rd, rec, rtol=1e-17)["same"]
+    r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec), "--rtol", "1e-12")
+    assert r.returncode == 0 and r.stdout.startswith("same to 1e-12 relative:") and "wm/image" in r.stdout, r.stdout
+    r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec), "--rtol", "-1")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--rtol" in r.stderr, r.stderr
     row["wm/image"] = math.nextafter(row["wm/image"], -math.inf)  # back to equal
     write_rows(rows[:-1])
     res = rpwd.compare_runs(rd, rec)
