@@ -1466,6 +1466,7 @@ def test_evaluation_reports_the_critics_calibration():
 
 def test_evaluation_reports_the_models_along_the_episode():
     cfg = smoke_cfg(train__gamma=0.9)
+    torch.manual_seed(0)  # its own init: the kerb ending and the reward head's guard below hold for this one
     agent = rpwd.Agent(cfg)
     with torch.no_grad():  # critic and reward head that depend on the state
         agent.critic[-1].weight.normal_(0.0, 0.5)
