@@ -489,15 +489,21 @@ DETER_NORMS = ("mean", "sum")
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")  # the CPU units that make bf16 matmuls faster than fp32
 
 
-def cpu_flags() -> set[str]:
-    """The CPU's feature flags (Linux /proc/cpuinfo; empty elsewhere, which means fp32 under "auto")."""
+def cpuinfo(name: str) -> str:
+    """The first `name : value` of Linux /proc/cpuinfo ("flags", "model name", "cpu family"...); "" elsewhere."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
+            key, _, value = line.partition(":")
+            if key.strip() == name:
+                return value.strip()
     except OSError:
         pass
-    return set()
+    return ""
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (empty off Linux, which means fp32 under "auto")."""
+    return set(cpuinfo("flags").split())
 
 
 def use_bf16(setting: str, device: str = "cpu") -> bool:
@@ -2887,7 +2893,7 @@ def compare_runs(run: str | Path, against: str | Path, rtol: float = 0.0) -> dic
                 continue
             rel = abs(x - y) / max(abs(x), abs(y)) if number(x) and number(y) else math.inf
             rel = math.inf if math.isnan(rel) else rel  # a NaN on either side is no rounding
-            if rel > res["max_rel"] or res["max_rel_at"] is None:
+            if rel > res["max_rel"]:  # rel > 0: x != y
                 res["max_rel"], res["max_rel_at"] = rel, f"{where}, {k}"
             if rel > rtol:
                 res["differ"] += 1
@@ -3717,11 +3723,9 @@ def machine_info() -> dict:
     import torch
     # a VM's CPU is often named only "AMD EPYC": CPUID's family and model tell its generation apart (25/17 is
     # Zen 4, 26/2 Zen 5), and two generations can round the same run differently
-    info = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
-    field = lambda name: next((l.split(":", 1)[1].strip() for l in info if l.split(":")[0].strip() == name), "")
     return {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "cpu_model": field("model name"),
-            "cpu_family": field("cpu family"), "cpu_model_id": field("model"),
+            "processor": platform.processor() or platform.machine(), "cpu_model": cpuinfo("model name"),
+            "cpu_family": cpuinfo("cpu family"), "cpu_model_id": cpuinfo("model"),
             "cpu_bf16_flags": sorted(cpu_flags() & set(BF16_CPU_FLAGS)), "torch": torch.__version__,
             "torch_capability": torch.backends.cpu.get_cpu_capability(), "torch_threads": torch.get_num_threads(),
             "date": time.strftime("%Y-%m-%d")}
