@@ -3925,6 +3925,10 @@ def main(argv=None) -> int:
             (path.parent / "bench.md").write_text(md)
             print(md)
             print(f"wrote {path} and {path.parent / 'bench.md'}")
+        sys.stdout.flush()  # a closed pipe shows here, inside the handler below, not at the interpreter's exit
+    except BrokenPipeError:  # `--stage compare | head`: the reader has what it wanted and left
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the final flush does not raise again
+        return 141  # 128 + SIGPIPE, what a shell reports for a command whose pipe closed
     except RpwdError as e:
         sys.stderr.write(f"rpwd: error: {e}\n")
         return 2

@@ -5,6 +5,7 @@ Run: python -m pytest -q test_rpwd.py
 import dataclasses
 import json
 import math
+import os
 import re
 import shutil
 import subprocess
@@ -1228,6 +1229,12 @@ def test_compare_finds_a_reproduced_run_and_the_first_value_that_differs(smoke_t
     write_rows(rows)
     r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec))
     assert r.returncode == 0 and r.stdout.startswith("same:"), r.stdout + r.stderr
+    read_end, write_end = os.pipe()  # `| head` that has left: the reader is gone before the first write
+    os.close(read_end)
+    r = subprocess.run([sys.executable, str(ROOT / "rpwd.py"), "--stage", "compare", "--run", str(rd), "--against",
+                        str(rec)], stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=300, cwd=ROOT)
+    os.close(write_end)
+    assert r.returncode == 141 and r.stderr == "", r.stderr  # no traceback, and the status a shell gives
     episodes[1]["success"] = 1.0  # the record's second episode met its goal: named by split, episode and key
     (rec / "eval.json").write_text(json.dumps({"run": str(rec), "splits": {"train": {"episodes": episodes}}}))
     res = rpwd.compare_runs(rd, rec)
