@@ -24,9 +24,9 @@ ROOT = Path(__file__).resolve().parent
 CFG = rpwd.EnvConfig()
 
 
-def cli(*args, timeout=300):
-    return subprocess.run([sys.executable, str(ROOT / "rpwd.py"), *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+def cli(*args, timeout=300, stdout=subprocess.PIPE):
+    return subprocess.run([sys.executable, str(ROOT / "rpwd.py"), *args], stdout=stdout, stderr=subprocess.PIPE,
+                          text=True, timeout=timeout, cwd=ROOT)
 
 
 def step_state(**kw):
@@ -1231,8 +1231,7 @@ def test_compare_finds_a_reproduced_run_and_the_first_value_that_differs(smoke_t
     assert r.returncode == 0 and r.stdout.startswith("same:"), r.stdout + r.stderr
     read_end, write_end = os.pipe()  # `| head` that has left: the reader is gone before the first write
     os.close(read_end)
-    r = subprocess.run([sys.executable, str(ROOT / "rpwd.py"), "--stage", "compare", "--run", str(rd), "--against",
-                        str(rec)], stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=300, cwd=ROOT)
+    r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec), stdout=write_end)
     os.close(write_end)
     assert r.returncode == 141 and r.stderr == "", r.stderr  # no traceback, and the status a shell gives
     episodes[1]["success"] = 1.0  # the record's second episode met its goal: named by split, episode and key
