@@ -1903,7 +1903,7 @@ class Agent(nn.Module):
             prev = prev * keep
         else:
             deter, stoch, prev = state
-        deter, _ = self.wm.rssm.img_step(deter, stoch, prev)
+        deter = self.wm.rssm.deter_step(deter, stoch, prev)  # h_t; the prior p(z_t | h_t) is not needed to act
         post = self.wm.rssm.posterior(deter, self.wm.rssm.embed_proj(embed))
         stoch = self.wm.rssm.sample(post)
         logits = self.actor(feat_of(deter, stoch))
