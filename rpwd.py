@@ -343,7 +343,7 @@ class Config:
     seed: int = 0
     device: str = "cpu"
     out: str = "runs"
-    teacher: str = ""  # teacher checkpoint; default runs/<task>/dense/seed<seed>/best.pt (train.keep_best) or checkpoint.pt
+    teacher: str = ""  # teacher checkpoint or run directory; default runs/<task>/dense/seed<seed>/best.pt (train.keep_best) or checkpoint.pt
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -2239,7 +2239,12 @@ def agent_file(run: str | Path) -> Path:
 
 
 def teacher_path(cfg: Config) -> Path:
-    return resolve(cfg.teacher) if cfg.teacher else agent_file(run_path(cfg.out, cfg.task, "dense", cfg.seed))
+    """The teacher's file: cfg.teacher as given, or through agent_file where it names a run directory, else the
+    same seed's dense run under cfg.out through agent_file (best.pt where the teacher kept its best)."""
+    if not cfg.teacher:
+        return agent_file(run_path(cfg.out, cfg.task, "dense", cfg.seed))
+    path = resolve(cfg.teacher)
+    return agent_file(path) if path.is_dir() else path
 
 
 def write_atomic(path: Path, write) -> None:
@@ -2292,6 +2297,10 @@ def load_teacher(cfg: Config) -> Agent:
     if not path.exists():
         raise RpwdError(f"method {cfg.method} needs a teacher checkpoint, none at {path}; make it with: "
                         f"python rpwd.py --stage teacher --task {cfg.task} --preset {cfg.preset} --seed {cfg.seed}")
+    if path.name == "checkpoint.pt" and (path.parent / "best.pt").exists():
+        # easy to mistake: a keep_best teacher's final weights are not the teacher its eval.json reports
+        print(f"note: {path} holds the teacher's final weights; its run kept its best in best.pt, which eval.json "
+              f"reports and the default reads (pass the run directory for it)", file=sys.stderr)
     ck = load_checkpoint(path)
     tcfg = config_from_checkpoint(ck)
     tcfg.device = cfg.device  # the teacher runs where the student runs
@@ -3808,7 +3817,7 @@ def parse_args(argv=None):
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output root (default: runs/ next to rpwd.py)")
-    p.add_argument("--teacher", default=None, help="teacher checkpoint (default runs/<task>/dense/seed<seed>/best.pt where train.keep_best kept one, else checkpoint.pt)")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint, or a teacher's run directory: its best.pt where train.keep_best kept one, else checkpoint.pt (default runs/<task>/dense/seed<seed>)")
     p.add_argument("--device", default=None, choices=["cpu", "cuda"])
     # extend: `--set a=1 --set b=2` keeps both (a plain store kept only the last flag's keys, silently)
     p.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",

@@ -1397,6 +1397,21 @@ def test_checkpoint_from_other_networks_is_refused_in_one_line(smoke_teacher, tm
     assert r.returncode == 2 and "does not fit this version's networks" in r.stderr
 
 
+def test_teacher_given_as_a_run_directory_reads_its_best_and_its_final_weights_say_so(smoke_teacher, tmp_path, capsys):
+    rd = tmp_path / "lane" / "dense" / "seed0"
+    shutil.copytree(smoke_teacher / "lane" / "dense" / "seed0", rd)
+    cfg = lambda t: rpwd.load_config("smoke", "lane", "sparse_d", {"teacher": str(t)})
+    assert rpwd.teacher_path(cfg(rd)) == rd / "checkpoint.pt"  # no best.pt: the run's only agent
+    shutil.copy(rd / "checkpoint.pt", rd / "best.pt")  # as train.keep_best leaves it
+    assert rpwd.teacher_path(cfg(rd)) == rd / "best.pt"
+    assert rpwd.teacher_path(rpwd.load_config("smoke", "lane", "sparse_d", {"out": str(tmp_path)})) == rd / "best.pt"
+    capsys.readouterr()
+    assert rpwd.load_teacher(cfg(rd)).source["path"] == str(rd / "best.pt") and capsys.readouterr().err == ""
+    assert rpwd.load_teacher(cfg(rd / "checkpoint.pt")).source["path"] == str(rd / "checkpoint.pt")  # as asked
+    err = capsys.readouterr().err
+    assert "final weights" in err and "best.pt" in err and len(err.strip().splitlines()) == 1
+
+
 def test_a_teacher_given_to_a_method_that_reads_none_is_refused(tmp_path):
     for args in (("--stage", "student", "--method", "sparse", "--teacher", "x.pt"),
                  ("--stage", "teacher", "--set", "teacher=x.pt")):
