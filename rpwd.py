@@ -3703,9 +3703,12 @@ def bench_markdown(result: dict) -> str:
     """results/bench/bench.md: the bench's tables as the README quotes them, with the machine they ran on."""
     m, pr = result["machine"], result["precision"]
     flags = ", ".join(pr["cpu_bf16_flags"]) or "none"
+    code = result.get("code") or {}  # benches written before the kit recorded its commit have none
+    commit = (f", rpwd at {code['commit'][:7]}{' (modified)' if code.get('modified') else ''}"
+              if code.get("commit") else "")
     out = [f"# `{result['command']}`\n", f"Machine: {cpu_name(m)}, {m['cpus']} CPUs, torch {m['torch']} (capability "
-           f"{m['torch_capability']}), {m['date']}. CPU bf16 flags: {flags}; `train.bf16: {pr['bf16_setting']}` runs "
-           f"**{'bf16' if pr['bf16'] else 'fp32'}** here.\n",
+           f"{m['torch_capability']}), {m['date']}{commit}. CPU bf16 flags: {flags}; `train.bf16: {pr['bf16_setting']}` "
+           f"runs **{'bf16' if pr['bf16'] else 'fp32'}** here.\n",
            f"Env (sim + BEV, random actions with resets, median of {result['env']['repeats']} interleaved repeats of "
            f"{result['env']['steps_per_repeat']} steps, {result['env']['bev_size']}x{result['env']['bev_size']}):\n",
            "| env | ms / step | steps / s |", "|---|---|---|"]
@@ -3816,7 +3819,7 @@ def parse_args(argv=None):
     p.add_argument("--route", type=int, default=0)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="output root (default: runs/ next to rpwd.py)")
+    p.add_argument("--out", default=None, help="output root (default: runs/ next to rpwd.py; explore and bench: results/)")
     p.add_argument("--teacher", default=None, help="teacher checkpoint, or a teacher's run directory: its best.pt where train.keep_best kept one, else checkpoint.pt (default runs/<task>/dense/seed<seed>)")
     p.add_argument("--device", default=None, choices=["cpu", "cuda"])
     # extend: `--set a=1 --set b=2` keeps both (a plain store kept only the last flag's keys, silently)
@@ -3924,10 +3927,10 @@ def main(argv=None) -> int:
         elif args.stage == "bench":
             cfg = config_from_args(args, "dense")
             result = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(),
-                      "precision": precision_info(cfg.train.bf16, cfg.device),
+                      "code": code_version(), "precision": precision_info(cfg.train.bf16, cfg.device),
                       "env": bench_env(size=cfg.env.bev_size), "collect": bench_collect(args.preset),
                       "agent": bench_agent(args.preset), "matmul": bench_matmul()}
-            path = resolve(cfg.out) / "bench" / "bench.json"
+            path = resolve(args.out or "results") / "bench" / "bench.json"  # a measurement, like explore's
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(result, indent=2))
             md = bench_markdown(result)

@@ -478,7 +478,7 @@ def test_cli_bad_input_is_one_line(args, needle):
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr
 
 
-def test_cli_render_and_bench(tmp_path):
+def test_cli_render_and_bench(tmp_path, monkeypatch):
     r = cli("--stage", "render", "--task", "overtake", "--split", "test", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
     import cv2
@@ -488,11 +488,20 @@ def test_cli_render_and_bench(tmp_path):
     out = rpwd.bench_env(steps=50, repeats=1)
     assert set(out["speedup_vs_racetrack"]) == {"lane", "overtake"}
     assert all(v > 0 for v in out["steps_per_s"].values())
-    result = {"command": "python rpwd.py --stage bench", "machine": rpwd.machine_info(),
-              "precision": rpwd.precision_info("auto"), "env": out,
-              "collect": rpwd.bench_collect("smoke", n_envs=(1, 2), rounds=3),
-              "agent": [rpwd.bench_agent_one("smoke", repeats=1)], "matmul": rpwd.bench_matmul(256, 1)}
-    md = rpwd.bench_markdown(result)
+    # `--stage bench` itself, with each part at smoke sizes, from a kit root in tmp_path: with no --out it writes
+    # results/bench/ there (where the issue and the README look), never runs/
+    env, collect, agent_one, matmul = rpwd.bench_env, rpwd.bench_collect, rpwd.bench_agent_one, rpwd.bench_matmul
+    monkeypatch.setattr(rpwd, "ROOT", tmp_path / "kit")
+    monkeypatch.setattr(rpwd, "bench_env", lambda size: out)
+    monkeypatch.setattr(rpwd, "bench_collect", lambda preset: collect("smoke", n_envs=(1, 2), rounds=3))
+    monkeypatch.setattr(rpwd, "bench_agent", lambda preset: [agent_one("smoke", repeats=1)])
+    monkeypatch.setattr(rpwd, "bench_matmul", lambda: matmul(256, 1))
+    assert rpwd.main(["--stage", "bench"]) == 0
+    result = json.loads((tmp_path / "kit" / "results" / "bench" / "bench.json").read_text())
+    md = (tmp_path / "kit" / "results" / "bench" / "bench.md").read_text()
+    assert not (tmp_path / "kit" / "runs").exists()
+    assert result["command"] == "python rpwd.py --stage bench" and set(result["code"]) == {"commit", "modified"}
+    assert md == rpwd.bench_markdown(result)
     ran = "bf16" if rpwd.use_bf16("auto") else "fp32"
     assert f"runs **{ran}** here" in md and rpwd.cpu_name(rpwd.machine_info()) in md
     a = result["agent"][0]
@@ -500,6 +509,10 @@ def test_cli_render_and_bench(tmp_path):
     assert a["update_gflop"] > 0 and result["matmul"]["gflop_per_s"] > 0
     assert f"one 256x256 matmul runs at {result['matmul']['gflop_per_s']} GFLOP/s" in md
     assert "| 2 | " in md and "| lane | " in md
+    commit = result["code"]["commit"]  # the kit root here is no git checkout: no commit, and the line names none
+    assert commit is None and "rpwd at" not in md
+    assert "rpwd at abc1234 (modified)" in rpwd.bench_markdown({**result, "code": {"commit": "abc1234" + "0" * 33,
+                                                                                  "modified": True}})
 
 
 # ----------------------------------------------------------------------------------------------------
