@@ -13,9 +13,9 @@ Copy-paste commands (from the repository root):
     python rpwd.py --stage student --method sparse_d            # the paper's student, from that teacher
     python rpwd.py --stage eval --run runs/lane/sparse_d/seed0  # seen + unseen routes -> eval.json
     python rpwd.py --stage compare --run runs/lane/sparse_d/seed0 --against results/runs/lane/sparse_d/seed0
-    python rpwd.py --stage explore                              # how often a random driver meets the goal
+    python rpwd.py --stage explore                              # how often a random driver meets the goal -> results/explore.json
     python rpwd.py --stage render --task lane --split train     # a PNG strip of BEV frames
-    python rpwd.py --stage bench                                # env, collection, update speed and GFLOP, peak RSS
+    python rpwd.py --stage bench                                # env, collection, update speed, GFLOP, peak RSS -> results/bench/
     python rpwd.py --stage notebook                             # tutorial.ipynb with its outputs
 
 Glossary
