@@ -256,6 +256,9 @@ class TrainConfig:
     retnorm_decay: float = 0.99
     eval_every: int = 5_000  # env steps between short evaluations
     eval_episodes: int = 3
+    # the final evaluation's (--stage eval, the matrix) episodes per route and policy mode; the spawn jitter
+    # (0.3 m, 0.015 rad) differs in each. 5: 60 / 45 episodes of each mode on lane's seen / unseen routes, 30 / 20 on overtake's
+    eval_per_route: int = 5
     log_every: int = 1_000  # env steps between metrics rows
     ckpt_every: int = 250  # updates between checkpoints (and one at the end) ...
     ckpt_minutes: float = 3.0  # ... and at most this much wall clock apart, so a kill loses minutes, not a run
@@ -468,8 +471,9 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     check_choice("train.bf16", cfg.train.bf16, BF16_CHOICES)
     check_choice("model.twohot", cfg.model.twohot, TWOHOT_SPACES)
     check_choice("distill.deter_norm", cfg.distill.deter_norm, DETER_NORMS)
-    if cfg.train.envs < 1:
-        raise RpwdError(f"train.envs must be >= 1, got {cfg.train.envs}")
+    for key in ("envs", "eval_per_route"):
+        if getattr(cfg.train, key) < 1:
+            raise RpwdError(f"train.{key} must be >= 1, got {getattr(cfg.train, key)}")
     if not 0 <= cfg.train.scripted_envs < cfg.train.envs:  # at least one env for the agent's own episodes
         raise RpwdError(f"train.scripted_envs must be in [0, train.envs - 1] = [0, {cfg.train.envs - 1}], "
                         f"got {cfg.train.scripted_envs}")
@@ -2170,7 +2174,7 @@ class Agent(nn.Module):
 
 CKPT_FORMAT = 1
 RESUME_FREE_KEYS = {"out", "device", "teacher", "train.threads", "train.env_steps", "train.eval_every",
-                    "train.eval_episodes", "train.log_every", "train.ckpt_every", "train.ckpt_minutes"}
+                    "train.eval_episodes", "train.eval_per_route", "train.log_every", "train.ckpt_every", "train.ckpt_minutes"}
 # one task's reward and view knobs never touch the other task's runs, so resuming ignores them; so does a knob added to
 # the kit after the run was made, where it holds its default (the run behaved as that default)
 OTHER_TASK_KEYS = {
@@ -2748,24 +2752,22 @@ def load_agent(run: str | Path) -> tuple[Agent, Config, dict]:
     return agent, cfg, ck
 
 
-EVAL_PER_ROUTE = 5  # episodes per route and policy mode; the spawn jitter (0.3 m, 0.015 rad) differs in each
-
-
 def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = None, seed: int = 0,
-             per_route: int = EVAL_PER_ROUTE, progress: bool = False) -> dict:
-    """Episodes over every route of the split(s), each route `per_route` times (or `episodes` in all),
-    with the sampled policy (the headline: the paper's metrics in `aggregate`, per route in `routes`) and
-    again with the greedy one (`aggregate.greedy_success`, episodes in `greedy_episodes`). The authors'
-    agent samples its actions in evaluation too (policy(mode="eval") -> .sample()), and the argmax of a
-    10-way joint action is often a zero-throttle action while most of the mass drives, so the greedy
-    numbers understate a trained actor and turn a near-uniform one into one arbitrary fixed action.
-    The agent is the run's (agent_file: best.pt where train.keep_best kept one). Writes run_dir/eval.json;
-    progress=True shows a progress line over all its episodes (minutes at the cpu preset)."""
+             per_route: int | None = None, progress: bool = False) -> dict:
+    """Episodes over every route of the split(s), each route `per_route` times (default: the run's
+    train.eval_per_route) or `episodes` in all, with the sampled policy (the headline: the paper's metrics in
+    `aggregate`, per route in `routes`) and again with the greedy one (`aggregate.greedy_success`, episodes
+    in `greedy_episodes`). The authors' agent samples its actions in evaluation too (policy(mode="eval") ->
+    .sample()), and the argmax of a 10-way joint action is often a zero-throttle action while most of the mass
+    drives, so the greedy numbers understate a trained actor and turn a near-uniform one into one arbitrary
+    fixed action. The agent is the run's (agent_file: best.pt where train.keep_best kept one). Writes
+    run_dir/eval.json; progress=True shows a progress line over all its episodes (minutes at the cpu preset)."""
     check_choice("split", split, SPLITS + ("both",))
     rd = resolve(run_dir)
     agent, cfg, ck = load_agent(rd)
     kept = agent_file(rd)  # the file load_agent read; the run's own progress is checkpoint.pt's
     run_state = load_checkpoint(rd / "checkpoint.pt", mmap=True)["state"] if kept.name == "best.pt" else ck["state"]
+    per_route = cfg.train.eval_per_route if per_route is None else per_route
     torch.manual_seed(seed)
     result = {"run": str(rd), "task": cfg.task, "method": cfg.method, "seed": cfg.seed, "env_steps": run_state["step"],
               "finished": run_state["finished"], "agent": kept.name, "agent_step": ck["state"]["step"],
@@ -3807,7 +3809,7 @@ def parse_args(argv=None):
     p.add_argument("--against", default=None, help="compare: the run or committed record (results/runs/...) to match")
     p.add_argument("--rtol", type=float, default=0.0, help="compare: numbers this close (relative) count as equal (default 0: bit for bit)")
     p.add_argument("--episodes", type=int, default=None,
-                   help="eval: episodes per split (default: every route 5 times); explore: per task and split (300)")
+                   help="eval: episodes per split (default: every route the run's train.eval_per_route times: 5, smoke 1); explore: per task and split (300)")
     p.add_argument("--video", action="store_true", help="eval: also write an MP4 of BEV frames beside reconstructions")
     p.add_argument("--runs", default="runs", help="report: root of the run directories")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="matrix: seeds")

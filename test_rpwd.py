@@ -1187,10 +1187,18 @@ def test_every_student_method_runs(smoke_teacher, method):
                                                                             "sparse_pd")
 
 
-def test_overtake_teacher_and_student_smoke(tmp_path):
-    for args in (["--stage", "teacher"], ["--stage", "student", "--method", "sparse_d_her"]):
-        r = cli(*args, "--task", "overtake", "--preset", "smoke", "--out", str(tmp_path))
-        assert r.returncode == 0, r.stderr[-2000:]
+@pytest.fixture(scope="module")
+def smoke_overtake_teacher(tmp_path_factory):
+    out = tmp_path_factory.mktemp("overtake_runs")
+    r = cli("--stage", "teacher", "--task", "overtake", "--preset", "smoke", "--out", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out
+
+
+def test_overtake_teacher_and_student_smoke(smoke_overtake_teacher):
+    r = cli("--stage", "student", "--method", "sparse_d_her", "--task", "overtake", "--preset", "smoke",
+            "--out", str(smoke_overtake_teacher))
+    assert r.returncode == 0, r.stderr[-2000:]
 
 
 def _kill_after_first_checkpoint(args: list, ck: Path, wait: float) -> dict:
@@ -1455,6 +1463,14 @@ def test_cli_rejects_unknown_keys_and_types(tmp_path):
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr
 
 
+def test_counts_out_of_range_are_refused():
+    for key in ("envs", "eval_per_route"):
+        with pytest.raises(rpwd.RpwdError, match=f"train.{key} must be >= 1, got 0"):
+            rpwd.load_config("smoke", overrides=[f"train.{key}=0"])
+    with pytest.raises(rpwd.RpwdError, match=r"train.scripted_envs must be in \[0, train.envs - 1\] = \[0, 0\]"):
+        rpwd.load_config("smoke", overrides=["train.scripted_envs=1"])  # the smoke preset steps one env
+
+
 def test_eval_stage_and_video(smoke_teacher):
     rd = smoke_teacher / "lane" / "dense" / "seed0"
     r = cli("--stage", "eval", "--run", str(rd), "--episodes", "2", "--video")
@@ -1468,12 +1484,16 @@ def test_eval_stage_and_video(smoke_teacher):
         assert {"success", "coll_per_km", "lane_inv_per_km", "off_centre"} <= set(block["aggregate"])
         assert block["routes"]
     assert list(rd.glob("video_*.mp4"))
-    ev = rpwd.evaluate(rd, split="train", per_route=2)  # the default: every route several times, two policies
-    block = ev["splits"]["train"]
     n_routes = len(rpwd.make_routes("lane", "train"))
-    assert block["aggregate"]["episodes"] == len(block["greedy_episodes"]) == 2 * n_routes
-    assert all(r["episodes"] == 2 for r in block["routes"].values()) and len(block["routes"]) == n_routes
-    assert 0.0 <= block["aggregate"]["greedy_success"] <= 100.0
+    # the default: every route the run's train.eval_per_route times (smoke: once, the cpu preset 5), two policies
+    assert rpwd.load_config("smoke").train.eval_per_route == 1 and rpwd.load_config("cpu").train.eval_per_route == 5
+    for per_route, want in ((None, 1), (2, 2)):
+        ev = rpwd.evaluate(rd, split="train", per_route=per_route)
+        block = ev["splits"]["train"]
+        assert ev["per_route"] == want
+        assert block["aggregate"]["episodes"] == len(block["greedy_episodes"]) == want * n_routes
+        assert all(r["episodes"] == want for r in block["routes"].values()) and len(block["routes"]) == n_routes
+        assert 0.0 <= block["aggregate"]["greedy_success"] <= 100.0
 
 
 def test_evaluation_reports_the_critics_calibration():
@@ -2034,8 +2054,11 @@ def test_resume_from_a_time_based_checkpoint(tmp_path):
     ck = tmp_path / "lane" / "dense" / "seed0" / "checkpoint.pt"
     state = _kill_after_first_checkpoint(args, ck, 2.0)  # never an update-count checkpoint: only the clock's
     assert 0 < state["step"] < 800 and state["updates"] < 1000000 and not state["finished"]
-    r = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    end = state["step"] + 40  # a resume-free budget: a few more env steps show it goes on from there
+    r = subprocess.run(args + [f"train.env_steps={end}"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert r.returncode == 0 and f"at env step {state['step']}," in r.stdout, r.stderr[-2000:]
+    final = torch.load(ck, map_location="cpu", weights_only=True)["state"]
+    assert final["finished"] and final["step"] >= end and final["updates"] >= state["updates"]
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -2138,7 +2161,7 @@ def test_code_distill_reward_term_pulls_the_reward_head_to_the_teachers():
     assert last < 0.2 * first
 
 
-def test_sparse_d_code_is_a_matrix_method_and_trains_on_smoke(smoke_teacher, tmp_path):
+def test_sparse_d_code_is_a_matrix_method_and_trains_on_smoke(smoke_teacher, smoke_overtake_teacher):
     assert "sparse_d_code" in rpwd.METHODS and "sparse_d_code" in rpwd.MATRIX_METHODS
     r = cli("--stage", "student", "--method", "sparse_d_code", "--preset", "smoke", "--out", str(smoke_teacher))
     assert r.returncode == 0, r.stderr[-2000:]  # trains, or says it already has (the parametrised test above)
@@ -2147,10 +2170,8 @@ def test_sparse_d_code_is_a_matrix_method_and_trains_on_smoke(smoke_teacher, tmp
     logged = set().union(*rows)
     assert {"distill/imag_reward", "distill/imag_next_kl", "distill/imag_next_deter", "distill/pair",
             "distill/post_deter"} <= logged
-    r = cli("--stage", "teacher", "--task", "overtake", "--preset", "smoke", "--out", str(tmp_path))
-    assert r.returncode == 0, r.stderr[-2000:]
     r = cli("--stage", "student", "--method", "sparse_d_code", "--task", "overtake", "--preset", "smoke",
-            "--out", str(tmp_path))
+            "--out", str(smoke_overtake_teacher))
     assert r.returncode == 0, r.stderr[-2000:]
 
 
