@@ -17,7 +17,8 @@ presets:
     env: {max_steps: 150}
     model: {cnn_depth: 4, vec_units: 8, deter: 32, stoch: 4, classes: 4, hidden: 32, units: 32, layers: 1}
     train: {env_steps: 300, prefill: 150, batch_size: 4, seq_len: 8, train_ratio: 32, replay_capacity: 2000,
-            horizon: 5, eval_every: 300, eval_episodes: 1, eval_per_route: 1, log_every: 100, ckpt_every: 10}
+            horizon: 5, eval_every: 300, eval_episodes: 1, eval_per_route: 1, log_every: 100, ckpt_every: 10,
+            guest_reading: false}
   # sized for a 2-core CPU, where one update costs as much as hundreds of env steps: a 32 px view, small nets
   # and ratio 24 (1 687 updates). Small nets trained often learnt where big ones trained rarely did: the lane
   # teacher, seed 0, reached 83% sampled success at 10 000 env steps and 100% at 20 000 with these sizes, while

@@ -275,6 +275,10 @@ class TrainConfig:
     scripted_envs: int = 0
     scripted_eps: float = 0.3
     threads: int = 2
+    # argv.json's guest_gflop_s / guest_gflop_s_end: one 2048² fp32 matmul's GFLOP/s as the command begins and ends
+    # (about 0.5 s each on a 2-core guest; the same arithmetic ran at 0.40-1.77x its recorded wall clock on one kind
+    # of guest, so a time needs it). The smoke preset, whose runs take seconds, skips it
+    guest_reading: bool = True
     # bf16 autocast of the network matmuls and convs: "auto" turns it on only where it is fast (a CPU with
     # AMX or AVX512-BF16, a CUDA device with bf16); without those units it is ~2.5x slower than fp32
     bf16: str = "auto"  # auto | true | false
@@ -2174,7 +2178,8 @@ class Agent(nn.Module):
 
 CKPT_FORMAT = 1
 RESUME_FREE_KEYS = {"out", "device", "teacher", "train.threads", "train.env_steps", "train.eval_every",
-                    "train.eval_episodes", "train.eval_per_route", "train.log_every", "train.ckpt_every", "train.ckpt_minutes"}
+                    "train.eval_episodes", "train.eval_per_route", "train.log_every", "train.ckpt_every", "train.ckpt_minutes",
+                    "train.guest_reading"}
 # one task's reward and view knobs never touch the other task's runs, so resuming ignores them; so does a knob added to
 # the kit after the run was made, where it holds its default (the run behaved as that default)
 OTHER_TASK_KEYS = {
@@ -2534,24 +2539,23 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     rng, her_rng = np.random.default_rng(cfg.seed), np.random.default_rng(cfg.seed + 7)  # actions, HER goals
     st = {"step": 0, "updates": 0, "episodes": 0, "resets": 0, "credit": 0.0, "wall": 0.0, "finished": False}
     cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
-    command = {"argv": argv if argv is not None else sys.argv, "machine": machine_info(), "code": code_version(),
-               "precision": precision_info(tr.bf16, cfg.device),  # argv.json's record of this command
-               # how fast this guest was as the command began (and, added at the end, as it finished): the same
-               # arithmetic ran at 0.40-1.77x its recorded wall clock on one kind of guest, so a time needs it
-               "guest_gflop_s": bench_matmul(repeats=3)["gflop_per_s"],
-               **({"teacher": teacher.source} if teacher is not None else {})}
-    if ckpt_path.exists():
-        ck = load_checkpoint(ckpt_path)
+    ck = load_checkpoint(ckpt_path) if ckpt_path.exists() else None
+    if ck is not None:
         diff = config_diff(flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg)),
                            RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | unread_method_keys(mc))
         if diff:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
                             f"use another --out or remove the run directory")
-        st = {"resets": ck["state"]["episodes"], **ck["state"]}
-        if st["finished"] and st["step"] >= tr.env_steps:
-            print(f"{label}: already finished at {st['step']} env steps; nothing to do ({rd})")
+        if ck["state"]["finished"] and ck["state"]["step"] >= tr.env_steps:
+            print(f"{label}: already finished at {ck['state']['step']} env steps; nothing to do ({rd})")
             return rd
-        st["finished"] = False
+    command = {"argv": argv if argv is not None else sys.argv, "machine": machine_info(), "code": code_version(),
+               "precision": precision_info(tr.bf16, cfg.device),  # argv.json's record of this command
+               # how fast this guest was as the command began (and, added at the end, as it finished)
+               **({"guest_gflop_s": bench_matmul(repeats=3)["gflop_per_s"]} if tr.guest_reading else {}),
+               **({"teacher": teacher.source} if teacher is not None else {})}
+    if ck is not None:
+        st = {"resets": ck["state"]["episodes"], **ck["state"], "finished": False}
         load_weights(agent, ck, ckpt_path)
         for name in ("opt_wm", "opt_actor", "opt_critic"):
             getattr(agent, name).load_state_dict(ck[name])
@@ -2699,9 +2703,9 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     prog.close()
     st["wall"], st["finished"] = wall0 + time.time() - t_start, True
     checkpoint()
-    # the guest's speed as this command ended, beside its reading at the start (meta: argv.json as written above)
-    (meta["resumed"][-1] if meta.get("resumed") else meta)["guest_gflop_s_end"] = bench_matmul(repeats=3)["gflop_per_s"]
-    write_text_atomic(rd / "argv.json", json.dumps(meta, indent=2))
+    if tr.guest_reading:  # the guest's speed as this command ended, beside its reading at the start (meta: argv.json)
+        (meta["resumed"][-1] if meta.get("resumed") else meta)["guest_gflop_s_end"] = bench_matmul(repeats=3)["gflop_per_s"]
+        write_text_atomic(rd / "argv.json", json.dumps(meta, indent=2))
     print(f"{label}: finished {st['step']} env steps, {st['updates']} updates in {st['wall']:.0f}s -> {rd}")
     return rd
 

@@ -1161,7 +1161,8 @@ def test_teacher_smoke_leaves_a_self_describing_run(smoke_teacher):
     assert ck["state"]["finished"] and ck["state"]["step"] == 300
     meta = json.loads((rd / "argv.json").read_text())
     code = meta["code"]  # the commit behind the numbers
-    assert meta["guest_gflop_s"] > 0 and meta["guest_gflop_s_end"] > 0  # how fast the guest was, start and end
+    # the smoke preset skips the guest's speed reading (train.guest_reading; test_resume_after_kill reads it)
+    assert "guest_gflop_s" not in meta and "guest_gflop_s_end" not in meta
     assert isinstance(code["modified"], bool)
     if (Path(rpwd.__file__).parent / ".git").exists():
         assert re.fullmatch("[0-9a-f]{40}", code["commit"])
@@ -1216,7 +1217,7 @@ def _kill_after_first_checkpoint(args: list, ck: Path, wait: float) -> dict:
 
 def test_resume_after_kill(tmp_path):
     args = [sys.executable, str(ROOT / "rpwd.py"), "--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path),
-            "--set", "train.env_steps=2000", "train.ckpt_every=5"]
+            "--set", "train.guest_reading=true", "train.env_steps=2000", "train.ckpt_every=5"]
     ck = tmp_path / "lane" / "dense" / "seed0" / "checkpoint.pt"
     step = _kill_after_first_checkpoint(args, ck, 1.0)["step"]
     assert 0 < step < 2000
@@ -1228,7 +1229,7 @@ def test_resume_after_kill(tmp_path):
     meta = json.loads((rd / "argv.json").read_text())
     assert "train.env_steps=2000" in meta["argv"] and [m["at_env_step"] for m in meta["resumed"]] == [step]
     assert "train.env_steps=400" in meta["resumed"][0]["argv"]
-    # the guest's speed as each command began; as it ended only for the one that finished
+    # the guest's speed (train.guest_reading) as each command began; as it ended only for the one that finished
     assert meta["guest_gflop_s"] > 0 and "guest_gflop_s_end" not in meta and meta["resumed"][0]["guest_gflop_s_end"] > 0
     assert yaml.safe_load((rd / "config.yaml").read_text())["train"]["env_steps"] == 400
 
