@@ -3162,7 +3162,8 @@ def train_wall_clock(runs: str | Path) -> tuple[dict, dict]:
     """wall[task][method] = {seed: training wall clock in s} of every evaluated run: the last `wall_s` of its
     metrics.jsonl (it includes any time the process was stopped, and not the evaluation); and
     machines[machine_label] = {"runs": runs timed on it, "gflop_s": the guest's matmul GFLOP/s each recorded as
-    it began and finished (argv.json, every command of a resumed run)}."""
+    it began and finished (argv.json, every command of a resumed run), "unread": runs whose config turned the
+    reading off (train.guest_reading)}."""
     wall: dict = {}
     machines: dict = {}
     order = {m: i for i, m in enumerate(METHOD_NAMES)}
@@ -3174,8 +3175,11 @@ def train_wall_clock(runs: str | Path) -> tuple[dict, dict]:
             argv = ev.parent / "argv.json"
             meta = json.loads(argv.read_text()) if argv.exists() else {}
             label = machine_label(meta) if meta else "unknown machine (no argv.json)"
-            entry = machines.setdefault(label, {"runs": 0, "gflop_s": []})
+            entry = machines.setdefault(label, {"runs": 0, "gflop_s": [], "unread": 0})
             entry["runs"] += 1
+            conf = ev.parent / "config.yaml"
+            entry["unread"] += conf.exists() and (yaml.safe_load(conf.read_text()) or {}).get("train", {}).get(
+                "guest_reading") is False
             entry["gflop_s"] += [c[k] for c in [meta, *meta.get("resumed", [])]
                                  for k in ("guest_gflop_s", "guest_gflop_s_end") if k in c]
     return wall, machines
@@ -3213,6 +3217,7 @@ def wall_clock_table(wall: dict, machines: dict, log: dict | None = None) -> str
     for label, m in machines.items():
         speed = (f"; the guest's fp32 matmul (2048², at the runs' threads) read {min(m['gflop_s']):.0f}–"
                  f"{max(m['gflop_s']):.0f} GFLOP/s as they began and ended" if m["gflop_s"] else
+                 "; the guest's speed not read (train.guest_reading off)" if m["unread"] == m["runs"] else
                  "; the guest's speed not recorded (runs from before the kit recorded it)")
         out.append(f"- {label}: {m['runs']} run(s){speed}")
     if log:

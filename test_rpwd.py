@@ -1060,6 +1060,7 @@ def test_report_aggregates_across_seeds(tmp_path):
     (runs / "lane" / "dense" / "seed0" / "argv.json").write_text(json.dumps(  # a VM's CPU named by CPUID too
         {"machine": {"cpu_model": "AMD EPYC", "cpu_family": "26", "cpu_model_id": "2", "cpu_bf16_flags": ["avx512_bf16"],
                      "torch_threads": 2}, "precision": {"bf16": True}}))
+    (runs / "lane" / "dense" / "seed0" / "config.yaml").write_text("train: {guest_reading: false}\n")  # smoke's
     summary = rpwd.report(runs, tmp_path / "results")
     assert summary["lane"]["dense"]["seen"]["n_seeds"] == 1
     node = summary["lane"]["sparse_d"]
@@ -1095,7 +1096,8 @@ def test_report_aggregates_across_seeds(tmp_path):
     assert "- Test Xeon, no bf16 units, fp32, 1 torch thread(s): 1 run(s); the guest's fp32 matmul" in md
     assert "read 60–120 GFLOP/s as they began and ended" in md
     assert "- unknown machine (no argv.json): 3 run(s); the guest's speed not recorded" in md
-    assert "- AMD EPYC (CPUID family 26 model 2), bf16 units (avx512_bf16), bf16, 2 torch thread(s): 1 run(s)" in md
+    assert ("- AMD EPYC (CPUID family 26 model 2), bf16 units (avx512_bf16), bf16, 2 torch thread(s): 1 run(s); "
+            "the guest's speed not read (train.guest_reading off)") in md
     assert "| lane | Sparse + D (ours) | 2 | 90.00 ± 10.00 | 45.00 ± 5.00 | 50.00 ± 10.00 | 25.00 ± 5.00 |" in md
     assert "The matrix's log" not in md  # no matrix_log.jsonl: no line about it
     # the report's own records (runs/ and the void ones kept apart in void/) give the same report again, through
