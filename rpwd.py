@@ -276,8 +276,8 @@ class TrainConfig:
     scripted_eps: float = 0.3
     threads: int = 2
     # argv.json's guest_gflop_s / guest_gflop_s_end: one 2048² fp32 matmul's GFLOP/s as the command begins and ends
-    # (about 0.5 s each on a 2-core guest; the same arithmetic ran at 0.40-1.77x its recorded wall clock on one kind
-    # of guest, so a time needs it). The smoke preset, whose runs take seconds, skips it
+    # (0.5-0.7 s each on the 2-core Zen 3 EPYC without bf16 units; the same arithmetic ran at 0.40-1.77x its recorded
+    # wall clock on one kind of guest, so a time needs it). The smoke preset, whose runs take seconds, skips it
     guest_reading: bool = True
     # bf16 autocast of the network matmuls and convs: "auto" turns it on only where it is fast (a CPU with
     # AMX or AVX512-BF16, a CUDA device with bf16); without those units it is ~2.5x slower than fp32
