@@ -12,11 +12,13 @@ defaults:
     max_steps: 1000
 
 presets:
-  # the whole pipeline in seconds: tiny nets, a few hundred env steps
+  # the whole pipeline in seconds: tiny nets, a few hundred env steps, an update every 4 env steps (ratio 8 at 4 x 8;
+  # at 32, one a step, updates took a third of the test suite's time: 800 against 582-593 s in all on the Zen 3
+  # EPYC without bf16 units, fp32, results/measured.md, session 64)
   smoke:
     env: {max_steps: 150}
     model: {cnn_depth: 4, vec_units: 8, deter: 32, stoch: 4, classes: 4, hidden: 32, units: 32, layers: 1}
-    train: {env_steps: 300, prefill: 150, batch_size: 4, seq_len: 8, train_ratio: 32, replay_capacity: 2000,
+    train: {env_steps: 300, prefill: 150, batch_size: 4, seq_len: 8, train_ratio: 8, replay_capacity: 2000,
             horizon: 5, eval_every: 300, eval_episodes: 1, eval_per_route: 1, log_every: 100, ckpt_every: 10,
             guest_reading: false}
   # sized for a 2-core CPU, where one update costs as much as hundreds of env steps: a 32 px view, small nets

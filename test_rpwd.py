@@ -1648,8 +1648,12 @@ def test_stopping_the_matrix_stops_its_cells(tmp_path):
                                "--out", str(out), "--set", "train.env_steps=100000"],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     logs = [out / "lane" / "dense" / f"seed{s}" / "log.txt" for s in (0, 1)]
+    metrics = [log.with_name("metrics.jsonl") for log in logs]
+
+    def updating(m):  # a metrics row past the prefill: the cell has made updates
+        return m.exists() and any(json.loads(r).get("updates", 0) > 0 for r in m.read_text().splitlines() if r)
     deadline = time.time() + 180
-    while time.time() < deadline and not all(l.exists() and "env steps" in l.read_text() for l in logs):
+    while time.time() < deadline and not all(updating(m) for m in metrics):
         time.sleep(0.5)
     cells = [p for p in _pids_naming(str(out)) if p != parent.pid]
     assert len(cells) == 2  # both teachers are training
@@ -2021,8 +2025,9 @@ def test_actor_lr_schedule_is_linear_in_env_steps_and_reaches_the_optimiser(tmp_
     assert rpwd.actor_lr(tr, 50) == rpwd.actor_lr(tr, 100) == 3e-4  # flat through prefill
     assert rpwd.actor_lr(tr, 600) == pytest.approx(1.65e-4) and rpwd.actor_lr(tr, 1100) == pytest.approx(3e-5)
     assert rpwd.actor_lr(tr, 9999) == pytest.approx(3e-5)
+    # ratio 32 at B4 x T8: an update at every env step, so the optimiser's last lr is the schedule's at the last one
     cfg = smoke_cfg(tmp_path, train__env_steps=600, train__prefill=150, train__ac_lr=1e-3, train__ac_lr_end=1e-4,
-                    train__eval_every=10_000, train__log_every=150)
+                    train__eval_every=10_000, train__log_every=150, train__train_ratio=32)
     rd = rpwd.train(cfg)
     lrs = [r["ac/lr"] for r in rpwd.metrics_rows(rd, "ac/lr")]
     assert len(lrs) == 3 and lrs[0] > lrs[1] > lrs[2] > 1e-4, lrs  # window means of a falling rate
