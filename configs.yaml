@@ -13,7 +13,7 @@ defaults:
 
 presets:
   # the whole pipeline in seconds: tiny nets, a few hundred env steps, an update every 4 env steps (ratio 8 at 4 x 8;
-  # at 32, one a step, updates took a third of the test suite's time: the suite 582-722 s against 800-1004 before,
+  # at 32, one a step, updates took a third of the test suite's time: the suite 582-731 s against 800-1004 before,
   # interleaved on the Zen 3 EPYC without bf16 units, fp32, results/measured.md, session 64)
   smoke:
     env: {max_steps: 150}
