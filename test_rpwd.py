@@ -1651,7 +1651,7 @@ def test_stopping_the_matrix_stops_its_cells(tmp_path):
     metrics = [log.with_name("metrics.jsonl") for log in logs]
 
     def updating(m):  # a metrics row past the prefill: the cell has made updates
-        return m.exists() and any(json.loads(r).get("updates", 0) > 0 for r in m.read_text().splitlines() if r)
+        return m.exists() and any(r["updates"] > 0 for r in rpwd.metrics_rows(m.parent, "updates"))
     deadline = time.time() + 180
     while time.time() < deadline and not all(updating(m) for m in metrics):
         time.sleep(0.5)
