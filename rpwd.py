@@ -2889,7 +2889,10 @@ def compare_runs(run: str | Path, against: str | Path, rtol: float = 0.0) -> dic
     differ come back, so last-bit rounding (the env's float64 sums on another CPU, say) reads apart from a run
     that went another way."""
     a, b = _run_record(resolve(run)), _run_record(resolve(against))
-    ignore = {"out", "teacher"} | OTHER_TASK_KEYS[b["config"]["task"]] | unread_method_keys(METHODS[b["config"]["method"]])
+    # knobs that touch no value compared: where files go, when checkpoints are written, and the guest's speed
+    # reading (its own RNG stream, into argv.json only)
+    ignore = ({"out", "teacher", "train.ckpt_every", "train.ckpt_minutes", "train.guest_reading"}
+              | OTHER_TASK_KEYS[b["config"]["task"]] | unread_method_keys(METHODS[b["config"]["method"]]))
     machine = lambda argv: machine_label(argv) + f", torch {argv.get('machine', {}).get('torch', '?')}"
     res = {"config_diff": config_diff(flatten(b["config"]), flatten(a["config"]), ignore),
            "rows": [len(a["rows"]), len(b["rows"])], "values": 0, "differ": 0, "first": None, "eval": False,

@@ -1286,7 +1286,9 @@ def test_compare_finds_a_reproduced_run_and_the_first_value_that_differs(smoke_t
     write_rows(rows)
     cfg = yaml.safe_load((rec / "config.yaml").read_text())
     cfg["train"]["wm_lr"] *= 2
-    cfg["distill"]["post_deter"] = 0.5  # a knob the teacher never reads is no difference
+    cfg["distill"]["post_deter"] = 0.5  # a knob the teacher never reads is no difference,
+    cfg["train"]["guest_reading"] = not cfg["train"]["guest_reading"]  # nor one that changes no logged value
+    cfg["train"]["ckpt_minutes"] *= 2
     (rec / "config.yaml").write_text(yaml.safe_dump(cfg))
     res = rpwd.compare_runs(rd, rec)
     assert not res["same"] and res["differ"] == 0 and res["config_diff"] == ["train.wm_lr"]
