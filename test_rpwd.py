@@ -1653,7 +1653,10 @@ def test_stopping_the_matrix_stops_its_cells(tmp_path):
     metrics = [log.with_name("metrics.jsonl") for log in logs]
 
     def updating(m):  # a metrics row past the prefill: the cell has made updates
-        return m.exists() and any(r["updates"] > 0 for r in rpwd.metrics_rows(m.parent, "updates"))
+        try:
+            return any(r["updates"] > 0 for r in rpwd.metrics_rows(m.parent, "updates"))
+        except (OSError, ValueError):  # not written yet, or a row read while it is being appended
+            return False
     deadline = time.time() + 180
     while time.time() < deadline and not all(updating(m) for m in metrics):
         time.sleep(0.5)
