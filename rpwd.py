@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -79,6 +80,15 @@ class RpwdError(ValueError):
 def check_choice(name: str, value: Any, choices) -> None:
     if value not in choices:
         raise RpwdError(f"unknown {name} {value!r}; choose one of: {', '.join(map(str, choices))}")
+
+
+def read_json(path: Path) -> Any:
+    """A JSON file the kit wrote (eval.json, argv.json, summary.json); one cut short or edited into bad JSON fails
+    with its path, not a traceback."""
+    try:
+        return json.loads(Path(path).read_text())
+    except ValueError as e:  # json's JSONDecodeError and a non-UTF-8 file's UnicodeDecodeError
+        raise RpwdError(f"unreadable {path} ({type(e).__name__}: {e}); rerun the stage that wrote it") from None
 
 
 # =====================================================================================================
@@ -442,6 +452,59 @@ def parse_sets(pairs: list[str] | None) -> dict:
     return out
 
 
+def _at_least(lo):
+    return f">= {lo}", lambda v: v >= lo
+
+
+def _above(lo):
+    return f"> {lo}", lambda v: v > lo
+
+
+def _within(lo, hi):
+    return f"in [{lo}, {hi}]", lambda v: lo <= v <= hi
+
+
+# the range of every numeric knob whose wrong value would otherwise surface as a traceback deep in training (a
+# modulo by zero at the first log row, an empty stack in imagination) or as a run that trains on nonsense (a
+# discount of 1.5, a negative learning rate). load_config checks them after the merge; a NaN fails every test.
+# Reward constants are left free: their sign is the user's choice
+CONFIG_BOUNDS = {
+    "seed": _at_least(0),  # numpy's generators take no negative seed
+    "env.max_steps": _at_least(1), "env.substeps": _at_least(1), "env.control_hz": _above(0),
+    "env.bev_metres": _above(0), "env.ot_bev_metres": _above(0),
+    "env.bev_behind": _within(0, 1), "env.ot_bev_behind": _within(0, 1),
+    **{f"model.{k}": _at_least(1) for k in ("cnn_depth", "vec_units", "deter", "stoch", "classes", "hidden", "units")},
+    "model.layers": _at_least(0), "model.bins": _at_least(2), "model.unimix": _within(0, 1),
+    **{f"train.{k}": _at_least(1) for k in ("env_steps", "batch_size", "seq_len", "replay_capacity", "horizon",
+                                            "eval_every", "eval_episodes", "eval_per_route", "log_every",
+                                            "ckpt_every", "envs", "threads")},
+    "train.prefill": _at_least(0), "train.train_ratio": _at_least(0),
+    "train.alpha": _at_least(0), "train.beta": _within(0, 1),
+    "train.gamma": _within(0, 1), "train.lam": _within(0, 1), "train.free_nats": _at_least(0),
+    **{f"train.{k}": _at_least(0) for k in ("image_scale", "vec_scale", "reward_loss_scale", "cont_scale",
+                                            "dyn_scale", "rep_scale", "entropy", "slowreg", "repval", "ac_lr_end")},
+    **{f"train.{k}": _above(0) for k in ("reward_scale", "wm_lr", "wm_eps", "wm_clip", "ac_lr", "ac_eps", "ac_clip",
+                                         "ckpt_minutes")},
+    "train.slow_rate": _within(0, 1), "train.retnorm_decay": _within(0, 1), "train.scripted_eps": _within(0, 1),
+    **{f"distill.{k}": _at_least(0) for k in ("post_deter", "post_stoch", "prior_deter", "prior_stoch", "policy",
+                                              "imag_reward", "imag_next_kl", "imag_next_deter", "pair",
+                                              "pair_alpha_r")},
+    "distill.pair_dim": _at_least(1), "distill.pair_steps": _at_least(1), "distill.pair_gamma": _within(0, 1),
+    "distill.pair_clip": _above(0),
+}
+
+
+def check_bounds(cfg) -> None:
+    """Each CONFIG_BOUNDS knob in its range, and a view the encoder can halve down to 4 x 4."""
+    for key, (text, ok) in CONFIG_BOUNDS.items():
+        value = functools.reduce(getattr, key.split("."), cfg)
+        if not ok(value):
+            raise RpwdError(f"{key} must be {text}, got {value}")
+    size = cfg.env.bev_size
+    if size < 8 or size & (size - 1):  # _conv_stack halves it to 4 x 4: a power of two from 8
+        raise RpwdError(f"env.bev_size must be a power of two >= 8 (the encoder halves it down to 4 x 4), got {size}")
+
+
 def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
                 overrides: dict | list | None = None) -> Config:
     """Merge configs.yaml blocks defaults -> preset -> task -> the preset's own block for that task
@@ -475,9 +538,7 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     check_choice("train.bf16", cfg.train.bf16, BF16_CHOICES)
     check_choice("model.twohot", cfg.model.twohot, TWOHOT_SPACES)
     check_choice("distill.deter_norm", cfg.distill.deter_norm, DETER_NORMS)
-    for key in ("envs", "eval_per_route"):
-        if getattr(cfg.train, key) < 1:
-            raise RpwdError(f"train.{key} must be >= 1, got {getattr(cfg.train, key)}")
+    check_bounds(cfg)
     if not 0 <= cfg.train.scripted_envs < cfg.train.envs:  # at least one env for the agent's own episodes
         raise RpwdError(f"train.scripted_envs must be in [0, train.envs - 1] = [0, {cfg.train.envs - 1}], "
                         f"got {cfg.train.scripted_envs}")
@@ -2520,6 +2581,21 @@ def policy_episodes(agent: Agent, cfg: Config, split: str, episodes: int | None,
              "route": routes[e % len(routes)]} for e, ep in enumerate(eps)]
 
 
+def read_metrics(path: Path, cut_tail: bool = False) -> list[tuple[str, dict]]:
+    """metrics.jsonl's (line, row) pairs. cut_tail=True drops a last line cut short (a write that ran out of disk):
+    resuming redoes every row after its checkpoint anyway. Any other unreadable line fails with its number."""
+    lines = [line for line in path.read_text().splitlines() if line]
+    out = []
+    for i, line in enumerate(lines, 1):
+        try:
+            out.append((line, json.loads(line)))
+        except ValueError:
+            if cut_tail and i == len(lines):
+                break
+            raise RpwdError(f"unreadable row {i} of {path}: {line[:60]!r}") from None
+    return out
+
+
 def train(cfg: Config, argv: list[str] | None = None) -> Path:
     """Train cfg.method on cfg.task; resumes from the run directory's checkpoint. Returns the run dir."""
     tr, mc = cfg.train, cfg.method_cfg
@@ -2565,7 +2641,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             her_rng.bit_generator.state = ck["rng"]["her"]
         torch.set_rng_state(ck["rng"]["torch"])
         mpath = rd / "metrics.jsonl"  # rows logged after the checkpoint are redone from here
-        kept = [l for l in mpath.read_text().splitlines() if l and json.loads(l)["step"] <= st["step"]] if mpath.exists() else []
+        kept = [l for l, row in read_metrics(mpath, cut_tail=True) if row["step"] <= st["step"]] if mpath.exists() else []
         write_text_atomic(mpath, "".join(l + "\n" for l in kept))
         # the run describes itself: config.yaml is what it now runs under (only resume-free keys can differ),
         # argv.json keeps the first command and adds each resuming one
@@ -2767,6 +2843,9 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
     fixed action. The agent is the run's (agent_file: best.pt where train.keep_best kept one). Writes
     run_dir/eval.json; progress=True shows a progress line over all its episodes (minutes at the cpu preset)."""
     check_choice("split", split, SPLITS + ("both",))
+    for name, n in (("episodes", episodes), ("per_route", per_route)):
+        if n is not None and n < 1:
+            raise RpwdError(f"evaluation {name} must be >= 1, got {n}")
     rd = resolve(run_dir)
     agent, cfg, ck = load_agent(rd)
     kept = agent_file(rd)  # the file load_agent read; the run's own progress is checkpoint.pt's
@@ -2861,7 +2940,7 @@ def open_loop(agent: Agent, episode: dict, context: int = 5, horizon: int = 15) 
 
 def metrics_rows(run_dir: str | Path, key: str | None = None) -> list[dict]:
     """A run's metrics.jsonl rows, or only those that log `key` (e.g. "eval/success", "train/success")."""
-    rows = [json.loads(l) for l in (resolve(run_dir) / "metrics.jsonl").read_text().splitlines() if l]
+    rows = [r for _, r in read_metrics(resolve(run_dir) / "metrics.jsonl")]
     return rows if key is None else [r for r in rows if key in r]
 
 
@@ -2869,11 +2948,11 @@ def _run_record(run_dir: Path) -> dict:
     """What compare_runs reads of a run directory or a committed record of one (results/runs/: no checkpoint)."""
     if not (run_dir / "metrics.jsonl").exists() or not (run_dir / "config.yaml").exists():
         raise RpwdError(f"{run_dir} is not a run directory (no metrics.jsonl or config.yaml)")
-    read = lambda name: json.loads((run_dir / name).read_text()) if (run_dir / name).exists() else None
+    read = lambda name: read_json(run_dir / name) if (run_dir / name).exists() else None
     try:
         rec = {"config": yaml.safe_load((run_dir / "config.yaml").read_text()), "rows": metrics_rows(run_dir),
                "argv": read("argv.json") or {}, "eval": read("eval.json")}
-    except (ValueError, yaml.YAMLError) as e:
+    except yaml.YAMLError as e:  # (the JSON files and metrics rows name their own bad line)
         raise RpwdError(f"{run_dir} holds an unreadable record ({type(e).__name__}: {str(e).splitlines()[0]})")
     if not isinstance(rec["config"], dict) or rec["config"].get("method") not in METHODS:
         raise RpwdError(f"{run_dir}/config.yaml is not a run's resolved config")
@@ -3018,7 +3097,7 @@ def summarize(runs: str | Path, valid: list[Path] | None = None) -> dict:
     runs (void_reason) are left out; valid: evaluated_runs(runs)[0] if already made."""
     summary: dict = {}
     for path in (rd / "eval.json" for rd in (evaluated_runs(runs)[0] if valid is None else valid)):
-        ev = json.loads(path.read_text())
+        ev = read_json(path)
         for sp, block in ev["splits"].items():
             node = summary.setdefault(ev["task"], {}).setdefault(ev["method"], {}).setdefault(SPLIT_NAMES[sp], {})
             node.setdefault("_seeds", []).append(block["aggregate"])
@@ -3037,7 +3116,7 @@ def per_seed_markdown(valid: list[Path], title: str, cell) -> str:
     the whole sample here, so a reading quotes them one by one, not only their mean."""
     cells: dict = {}
     for rd in valid:
-        ev = json.loads((rd / "eval.json").read_text())
+        ev = read_json(rd / "eval.json")
         cells.setdefault((ev["task"], ev["method"]), {})[ev["seed"]] = cell(rd, ev)
     seeds = sorted({s for c in cells.values() for s in c})
     out = [f"### {title}\n", "| Task | Method | " + " | ".join(f"seed {s}" for s in seeds) + " |",
@@ -3176,7 +3255,7 @@ def train_wall_clock(runs: str | Path) -> tuple[dict, dict]:
             task, method, seed = ev.parts[-4], ev.parts[-3], ev.parts[-2]
             wall.setdefault(task, {}).setdefault(method, {})[seed] = max(r["wall_s"] for r in rows)
             argv = ev.parent / "argv.json"
-            meta = json.loads(argv.read_text()) if argv.exists() else {}
+            meta = read_json(argv) if argv.exists() else {}
             label = machine_label(meta) if meta else "unknown machine (no argv.json)"
             entry = machines.setdefault(label, {"runs": 0, "gflop_s": [], "unread": 0})
             entry["runs"] += 1
@@ -3373,6 +3452,8 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     slow each other several times over), its output in <run>/log.txt; a student starts once its teacher is
     done. Each cell that ran (trained, evaluated or was stopped) logs its start and end to
     <out>/matrix_log.jsonl. Stopping the matrix stops its cells."""
+    if jobs < 1:
+        raise RpwdError(f"matrix jobs must be >= 1, got {jobs}")
     plan, outp = matrix_plan(seeds, tasks, methods), resolve(out)
     outp.mkdir(parents=True, exist_ok=True)
 
@@ -3472,6 +3553,8 @@ def explore(tasks=TASKS, episodes: int = 300, seed: int = 0, **overrides) -> dic
     """How often a uniformly random driver (the prefill policy) meets the sparse goal: whether a sparse
     student can learn at all. Per task and split: success %, distance driven, episode length, terminations.
     With overtake, also the dense reward's audit of scripted behaviours (reward_audit). overrides: EnvConfig."""
+    if episodes < 1:
+        raise RpwdError(f"explore episodes must be >= 1, got {episodes}")
     out = {"policy": "uniform over the 10 actions (the prefill policy is the same)", "episodes": episodes,
            "seed": seed, "env_overrides": overrides, "tasks": {}}
     for task in tasks:
@@ -3909,7 +3992,7 @@ def main(argv=None) -> int:
         elif args.stage == "report":
             out = args.out or args.results
             report(args.runs, out)
-            print(markdown_tables(json.loads((resolve(out) / "summary.json").read_text())))
+            print(markdown_tables(read_json(resolve(out) / "summary.json")))
             print(void_markdown(evaluated_runs(args.runs)[1]))
             print(f"wrote {resolve(out)}/summary.json, tables.md and plots")
         elif args.stage == "matrix":
@@ -3929,8 +4012,8 @@ def main(argv=None) -> int:
             sets = parse_sets(args.set)
             if set(sets) - {"env"}:
                 raise RpwdError(f"explore takes only env.* settings, got {', '.join(sorted(set(sets) - {'env'}))}")
-            res = explore((args.task,) if args.task else TASKS, episodes=args.episodes or 300, seed=args.seed,
-                          **sets.get("env", {}))
+            res = explore((args.task,) if args.task else TASKS, episodes=300 if args.episodes is None else args.episodes,
+                          seed=args.seed, **sets.get("env", {}))
             res = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(), **res}
             path = resolve(args.out or "results") / "explore.json"
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -3956,6 +4039,9 @@ def main(argv=None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the final flush does not raise again
         return 141  # 128 + SIGPIPE, what a shell reports for a command whose pipe closed
     except RpwdError as e:
+        sys.stderr.write(f"rpwd: error: {e}\n")
+        return 2
+    except OSError as e:  # the file system said no: --out on a file, a read-only directory, a full disk
         sys.stderr.write(f"rpwd: error: {e}\n")
         return 2
     except KeyboardInterrupt:

@@ -478,6 +478,43 @@ def test_cli_bad_input_is_one_line(args, needle):
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr
 
 
+@pytest.mark.parametrize("args,needle", [  # counts out of range, through main() in this process (no 4 s of imports)
+    (["--stage", "render", "--seed", "-1"], "seed must be >= 0, got -1"),
+    (["--stage", "teacher", "--preset", "smoke", "--set", "train.log_every=0"], "train.log_every must be >= 1"),
+    (["--stage", "eval", "--run", "results/runs/lane/sparse/seed0", "--episodes", "0"], "episodes must be >= 1, got 0"),
+    (["--stage", "matrix", "--preset", "smoke", "--jobs", "0"], "jobs must be >= 1"),
+    (["--stage", "explore", "--episodes", "0"], "explore episodes must be >= 1, got 0"),
+])
+def test_main_refuses_counts_out_of_range(args, needle, tmp_path, capsys):
+    files = {p: p.stat().st_mtime for p in (rpwd.ROOT / "results").rglob("*") if p.is_file()}
+    assert rpwd.main(args + ["--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rpwd: error: ") and len(err.strip().splitlines()) == 1 and needle in err, err
+    assert list(tmp_path.iterdir()) == []  # refused before any run directory, render or measurement was written
+    assert {p: p.stat().st_mtime for p in (rpwd.ROOT / "results").rglob("*") if p.is_file()} == files
+
+
+def test_unreadable_files_and_paths_are_one_line(smoke_teacher, tmp_path, capsys):
+    """A report over an eval.json cut short, a metrics row edited into bad JSON, an --out that is a file: exit 2
+    and one line naming the file, not a traceback."""
+    rd = tmp_path / "runs" / "lane" / "dense" / "seed0"
+    shutil.copytree(smoke_teacher / "lane" / "dense" / "seed0", rd, ignore=shutil.ignore_patterns("*.pt"))
+    (rd / "eval.json").write_text('{"run": "cut sh')
+    assert rpwd.main(["--stage", "report", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "rep")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"rpwd: error: unreadable {rd / 'eval.json'} (JSONDecodeError") and err.count("\n") == 1
+    lines = (rd / "metrics.jsonl").read_text().splitlines()
+    (rd / "metrics.jsonl").write_text("\n".join(lines[:1] + ["{oops"] + lines[1:]) + "\n")
+    with pytest.raises(rpwd.RpwdError, match=f"unreadable row 2 of {re.escape(str(rd))}"):
+        rpwd.metrics_rows(rd)
+    with pytest.raises(rpwd.RpwdError, match="unreadable row 2 of"):  # only a last row may be cut, and only on resume
+        rpwd.read_metrics(rd / "metrics.jsonl", cut_tail=True)
+    (tmp_path / "afile").write_text("")
+    assert rpwd.main(["--stage", "render", "--out", str(tmp_path / "afile")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rpwd: error: [Errno 20] Not a directory") and err.count("\n") == 1, err
+
+
 def test_cli_render_and_bench(tmp_path, monkeypatch):
     r = cli("--stage", "render", "--task", "overtake", "--split", "test", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
@@ -1223,6 +1260,8 @@ def test_resume_after_kill(tmp_path):
     ck = tmp_path / "lane" / "dense" / "seed0" / "checkpoint.pt"
     step = _kill_after_first_checkpoint(args, ck, 1.0)["step"]
     assert 0 < step < 2000
+    with open(ck.parent / "metrics.jsonl", "a") as f:  # and a last row cut short (a write that ran out of disk)
+        f.write('{"step": 99999, "wm/ima')
     r = subprocess.run(args[:-2] + ["train.env_steps=400", "train.ckpt_every=5"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "resuming" in r.stdout
@@ -1234,6 +1273,8 @@ def test_resume_after_kill(tmp_path):
     # the guest's speed (train.guest_reading) as each command began; as it ended only for the one that finished
     assert meta["guest_gflop_s"] > 0 and "guest_gflop_s_end" not in meta and meta["resumed"][0]["guest_gflop_s_end"] > 0
     assert yaml.safe_load((rd / "config.yaml").read_text())["train"]["env_steps"] == 400
+    steps = [r["step"] for r in rpwd.metrics_rows(rd)]  # the cut row dropped, the rows after the checkpoint redone
+    assert 99999 not in steps and steps == sorted(steps) and steps[-1] == 400
 
 
 def test_compare_finds_a_reproduced_run_and_the_first_value_that_differs(smoke_teacher, tmp_path):
@@ -1294,7 +1335,7 @@ def test_compare_finds_a_reproduced_run_and_the_first_value_that_differs(smoke_t
     assert not res["same"] and res["differ"] == 0 and res["config_diff"] == ["train.wm_lr"]
     (rec / "metrics.jsonl").write_text('{"step": 1000, "wm/ima')  # a record cut short: one line, exit 2
     r = cli("--stage", "compare", "--run", str(rd), "--against", str(rec))
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "unreadable record" in r.stderr
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "unreadable row 1 of" in r.stderr
 
 
 def test_resume_checks_only_the_knobs_that_touch_the_run(smoke_teacher):
@@ -1472,6 +1513,29 @@ def test_counts_out_of_range_are_refused():
     for key in ("envs", "eval_per_route"):
         with pytest.raises(rpwd.RpwdError, match=f"train.{key} must be >= 1, got 0"):
             rpwd.load_config("smoke", overrides=[f"train.{key}=0"])
+    # every bounded knob refuses -1 (each bound is at or above 0), by name, before any training starts
+    for key in rpwd.CONFIG_BOUNDS:
+        with pytest.raises(rpwd.RpwdError, match=f"^{re.escape(key)} must be "):
+            rpwd.load_config("smoke", overrides=[f"{key}=-1"])
+    # the values that once ran into a traceback (a modulo by zero, an empty stack, a bad scatter index, a view the
+    # encoder cannot halve to 4 x 4) or trained on nonsense, each at the edge of its range
+    for sets, needle in ((["train.eval_episodes=0"], "train.eval_episodes must be >= 1"),
+                         (["train.horizon=0"], "train.horizon must be >= 1"),
+                         (["train.log_every=0"], "train.log_every must be >= 1"),
+                         (["train.ckpt_every=0"], "train.ckpt_every must be >= 1"),
+                         (["model.bins=1"], "model.bins must be >= 2"),
+                         (["train.gamma=1.5"], r"train.gamma must be in \[0, 1\], got 1.5"),
+                         (["train.wm_lr=0"], "train.wm_lr must be > 0, got 0.0"),
+                         (["train.wm_lr=nan"], "train.wm_lr must be > 0, got nan"),
+                         (["env.bev_size=48"], "env.bev_size must be a power of two >= 8"),
+                         (["env.bev_size=4"], "env.bev_size must be a power of two >= 8")):
+        with pytest.raises(rpwd.RpwdError, match=needle):
+            rpwd.load_config("smoke", overrides=sets)
+    for preset in ("smoke", "cpu", "paper"):  # and every shipped block is within range
+        for task in rpwd.TASKS:
+            for method in rpwd.METHODS:
+                rpwd.load_config(preset, task, method)
+    rpwd.load_config("smoke", overrides=["train.gamma=1", "train.prefill=0", "model.layers=0", "env.bev_size=8"])
     with pytest.raises(rpwd.RpwdError, match=r"train.scripted_envs must be in \[0, train.envs - 1\] = \[0, 0\]"):
         rpwd.load_config("smoke", overrides=["train.scripted_envs=1"])  # the smoke preset steps one env
 
