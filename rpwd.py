@@ -491,6 +491,7 @@ CONFIG_BOUNDS = {
                                               "pair_alpha_r")},
     "distill.pair_dim": _at_least(1), "distill.pair_steps": _at_least(1), "distill.pair_gamma": _within(0, 1),
     "distill.pair_clip": _above(0),
+    "her.k": _at_least(0), "her.horizon": _at_least(0), "her.min_goal_dist": _at_least(0),
 }
 
 
@@ -503,6 +504,42 @@ def check_bounds(cfg) -> None:
     size = cfg.env.bev_size
     if size < 8 or size & (size - 1):  # _conv_stack halves it to 4 x 4: a power of two from 8
         raise RpwdError(f"env.bev_size must be a power of two >= 8 (the encoder halves it down to 4 x 4), got {size}")
+
+
+def batch_plan(cfg) -> tuple[int, int]:
+    """(sequences drawn from replay, copies of each) per update: HER's k relabelled copies count toward
+    train.batch_size, so an update costs the same compute with or without it."""
+    k_plus_1 = cfg.her.k + 1 if cfg.method_cfg.her else 1
+    return max(1, cfg.train.batch_size // k_plus_1), k_plus_1
+
+
+def check_config(cfg) -> None:
+    """Every choice, range and cross-knob rule of a Config: load_config runs it after the merge, and train() again
+    for a Config made or changed in code (dataclasses.replace in a notebook)."""
+    check_choice("method", cfg.method, METHODS)
+    check_choice("device", cfg.device.split(":")[0], ("cpu", "cuda"))
+    check_choice("method_cfg.reward", cfg.method_cfg.reward, REWARDS)
+    check_choice("train.bf16", cfg.train.bf16, BF16_CHOICES)
+    check_choice("model.twohot", cfg.model.twohot, TWOHOT_SPACES)
+    check_choice("distill.deter_norm", cfg.distill.deter_norm, DETER_NORMS)
+    check_bounds(cfg)
+    if not 0 <= cfg.train.scripted_envs < cfg.train.envs:  # at least one env for the agent's own episodes
+        raise RpwdError(f"train.scripted_envs must be in [0, train.envs - 1] = [0, {cfg.train.envs - 1}], "
+                        f"got {cfg.train.scripted_envs}")
+    if cfg.teacher and not cfg.method_cfg.uses_teacher:  # else it would sit unread in config.yaml
+        raise RpwdError(f"method {cfg.method} reads no teacher: drop --teacher / teacher=")
+    tr = cfg.train
+    if tr.unbias_heads and tr.prioritized:
+        raise RpwdError("train.unbias_heads weights against uniform replay; it needs train.prioritized false")
+    if min(tr.terminal_frac, tr.reward_frac) < 0 or tr.terminal_frac + tr.reward_frac > 1:
+        raise RpwdError(f"train.terminal_frac and train.reward_frac are shares of one batch: each >= 0, their sum "
+                        f"<= 1, got {tr.terminal_frac} and {tr.reward_frac}")
+    base_batch, k_plus_1 = batch_plan(cfg)
+    updates = max(0, tr.env_steps - tr.prefill) * tr.train_ratio / (base_batch * k_plus_1 * tr.seq_len)
+    if updates < 1:  # it would finish "trained" on the prefill's random actions alone
+        raise RpwdError(f"the run would make no update: (train.env_steps {tr.env_steps} - train.prefill {tr.prefill}) x "
+                        f"train.train_ratio {tr.train_ratio:g} / ({base_batch * k_plus_1} sequences a batch x "
+                        f"train.seq_len {tr.seq_len}) = {updates:.2f}")
 
 
 def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
@@ -532,24 +569,7 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     data = merge(data, {"preset": preset, "task": task, "method": method})
     data = merge(data, parse_sets(overrides) if isinstance(overrides, list) else (overrides or {}))
     cfg = build_dataclass(Config, data)
-    check_choice("method", cfg.method, METHODS)
-    check_choice("device", cfg.device.split(":")[0], ("cpu", "cuda"))
-    check_choice("method_cfg.reward", cfg.method_cfg.reward, REWARDS)
-    check_choice("train.bf16", cfg.train.bf16, BF16_CHOICES)
-    check_choice("model.twohot", cfg.model.twohot, TWOHOT_SPACES)
-    check_choice("distill.deter_norm", cfg.distill.deter_norm, DETER_NORMS)
-    check_bounds(cfg)
-    if not 0 <= cfg.train.scripted_envs < cfg.train.envs:  # at least one env for the agent's own episodes
-        raise RpwdError(f"train.scripted_envs must be in [0, train.envs - 1] = [0, {cfg.train.envs - 1}], "
-                        f"got {cfg.train.scripted_envs}")
-    if cfg.teacher and not cfg.method_cfg.uses_teacher:  # else it would sit unread in config.yaml
-        raise RpwdError(f"method {cfg.method} reads no teacher: drop --teacher / teacher=")
-    tr = cfg.train
-    if tr.unbias_heads and tr.prioritized:
-        raise RpwdError("train.unbias_heads weights against uniform replay; it needs train.prioritized false")
-    if min(tr.terminal_frac, tr.reward_frac) < 0 or tr.terminal_frac + tr.reward_frac > 1:
-        raise RpwdError(f"train.terminal_frac and train.reward_frac are shares of one batch: each >= 0, their sum "
-                        f"<= 1, got {tr.terminal_frac} and {tr.reward_frac}")
+    check_config(cfg)
     return cfg
 
 
@@ -2382,10 +2402,16 @@ def load_teacher(cfg: Config) -> Agent:
     diff = [f"{k} {theirs[k]} (teacher) vs {mine[k]} (student)" for k in mine if mine[k] != theirs[k]]
     if diff:
         raise RpwdError(f"teacher {path} has other latent sizes: {', '.join(diff)}")
+    run_ck = path.parent / "checkpoint.pt"  # the teacher run's own progress (best.pt's is that of its best evaluation)
+    run = load_checkpoint(run_ck, mmap=True)["state"] if path.name == "best.pt" and run_ck.exists() else ck["state"]
+    if not run["finished"]:  # killed part-way, or still training beside this student
+        print(f"note: the teacher's run {path.parent} has not finished (env step {run['step']} of "
+              f"{tcfg.train.env_steps}); this student reads it part-way. Rerun the teacher's command to finish it",
+              file=sys.stderr)
     teacher = Agent(tcfg)
     load_weights(teacher, ck, path)
     # which teacher this is, for the student's argv.json: best.pt and checkpoint.pt of one run differ
-    teacher.source = {"path": str(path), "env_step": ck["state"]["step"]}
+    teacher.source = {"path": str(path), "env_step": ck["state"]["step"], "run_finished": run["finished"]}
     teacher.eval()
     for p in teacher.parameters():
         p.requires_grad_(False)
@@ -2598,6 +2624,7 @@ def read_metrics(path: Path, cut_tail: bool = False) -> list[tuple[str, dict]]:
 
 def train(cfg: Config, argv: list[str] | None = None) -> Path:
     """Train cfg.method on cfg.task; resumes from the run directory's checkpoint. Returns the run dir."""
+    check_config(cfg)
     tr, mc = cfg.train, cfg.method_cfg
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise RpwdError(f"device {cfg.device!r} asked for, but torch sees no CUDA device; use --device cpu")
@@ -2678,8 +2705,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         with open(rd / "metrics.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
 
-    k_plus_1 = cfg.her.k + 1 if mc.her else 1
-    base_batch = max(1, tr.batch_size // k_plus_1)  # HER copies count toward the batch: same compute
+    base_batch, k_plus_1 = batch_plan(cfg)
     per_update = base_batch * k_plus_1 * tr.seq_len
     prog = Progress(label, tr.env_steps, st["step"], tr.prefill)
     u0, t_start, wall0 = st["updates"], time.time(), st["wall"]

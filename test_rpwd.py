@@ -988,20 +988,20 @@ def test_a_preset_can_hold_a_block_for_one_task(monkeypatch):
     after the method block, for that method only; a task or method name they do not know fails in one line."""
     blocks = rpwd.read_blocks()
     fake = {**blocks, "presets": {**blocks["presets"], "cpu": {**blocks["presets"]["cpu"],
-                                                              "tasks": {"overtake": {"train": {"env_steps": 1234}}}}}}
+                                                              "tasks": {"overtake": {"train": {"env_steps": 12345}}}}}}
     monkeypatch.setattr(rpwd, "read_blocks", lambda: fake)
-    assert rpwd.load_config("cpu", "overtake").train.env_steps == 1234
-    assert rpwd.load_config("cpu", "lane").train.env_steps != 1234 != rpwd.load_config("smoke", "overtake").train.env_steps
-    assert rpwd.load_config("cpu", "overtake", overrides=["train.env_steps=7"]).train.env_steps == 7
+    assert rpwd.load_config("cpu", "overtake").train.env_steps == 12345
+    assert rpwd.load_config("cpu", "lane").train.env_steps != 12345 != rpwd.load_config("smoke", "overtake").train.env_steps
+    assert rpwd.load_config("cpu", "overtake", overrides=["train.env_steps=7000"]).train.env_steps == 7000
     fake["presets"]["cpu"]["tasks"] = {"overtak": {}}
     with pytest.raises(rpwd.RpwdError, match="unknown presets.cpu.tasks 'overtak'"):
         rpwd.load_config("cpu", "lane")
     # ... and that block a block for one method, merged after the method's own block
-    fake["presets"]["cpu"]["tasks"] = {"overtake": {"train": {"env_steps": 1234},
+    fake["presets"]["cpu"]["tasks"] = {"overtake": {"train": {"env_steps": 12345},
                                                     "methods": {"dense": {"train": {"terminal_frac": 0.5}}}}}
     teacher, student = rpwd.load_config("cpu", "overtake", "dense"), rpwd.load_config("cpu", "overtake", "sparse_d")
     assert teacher.train.terminal_frac == 0.5 and teacher.train.reward_scale == 100.0  # the method block (reward_scale) still applies
-    assert student.train.terminal_frac == 0.0 and student.train.env_steps == teacher.train.env_steps == 1234
+    assert student.train.terminal_frac == 0.0 and student.train.env_steps == teacher.train.env_steps == 12345
     assert rpwd.load_config("cpu", "lane", "dense").train.terminal_frac == 0.0
     assert rpwd.load_config("cpu", "overtake", "dense", overrides=["train.terminal_frac=0.1"]).train.terminal_frac == 0.1
     fake["presets"]["cpu"]["tasks"] = {"overtake": {"methods": {"dens": {}}}}
@@ -1220,9 +1220,11 @@ def test_every_student_method_runs(smoke_teacher, method):
         assert {"distill/post_deter", "distill/post_stoch", "distill/prior_deter", "distill/prior_stoch"} <= logged
     if rpwd.METHODS[method].policy_distill:
         assert "distill/policy" in logged
-    meta = json.loads((rd / "argv.json").read_text())  # the run names the teacher file it read, and its env step
+    meta = json.loads((rd / "argv.json").read_text())  # the run names the teacher file it read, its env step
     assert meta.get("teacher") == ({"path": str(smoke_teacher / "lane" / "dense" / "seed0" / "checkpoint.pt"),
-                                    "env_step": 300} if rpwd.METHODS[method].uses_teacher else None)
+                                    "env_step": 300, "run_finished": True}  # and whether the teacher's run was done
+                                   if rpwd.METHODS[method].uses_teacher else None)
+    assert "has not finished" not in r.stderr
     assert not any(k.startswith("distill/") for k in logged) or method in ("sparse_d", "sparse_d_her", "sparse_d_code",
                                                                             "sparse_pd")
 
@@ -1477,6 +1479,16 @@ def test_teacher_given_as_a_run_directory_reads_its_best_and_its_final_weights_s
     assert rpwd.load_teacher(cfg(rd / "checkpoint.pt")).source["path"] == str(rd / "checkpoint.pt")  # as asked
     err = capsys.readouterr().err
     assert "final weights" in err and "best.pt" in err and len(err.strip().splitlines()) == 1
+    # a teacher whose run stopped part-way (killed, or still training): read, with a note, and argv.json says so
+    assert rpwd.load_teacher(cfg(rd)).source["run_finished"] is True
+    ck = rpwd.load_checkpoint(rd / "checkpoint.pt")
+    ck["state"]["finished"] = False
+    rpwd.save_checkpoint(rd / "checkpoint.pt", ck)
+    capsys.readouterr()
+    assert rpwd.load_teacher(cfg(rd)).source["run_finished"] is False  # best.pt's run, read from checkpoint.pt
+    err = capsys.readouterr().err
+    assert f"the teacher's run {rd} has not finished (env step {ck['state']['step']} of 300)" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_a_teacher_given_to_a_method_that_reads_none_is_refused(tmp_path):
@@ -1528,7 +1540,9 @@ def test_counts_out_of_range_are_refused():
                          (["train.wm_lr=0"], "train.wm_lr must be > 0, got 0.0"),
                          (["train.wm_lr=nan"], "train.wm_lr must be > 0, got nan"),
                          (["env.bev_size=48"], "env.bev_size must be a power of two >= 8"),
-                         (["env.bev_size=4"], "env.bev_size must be a power of two >= 8")):
+                         (["env.bev_size=4"], "env.bev_size must be a power of two >= 8"),
+                         (["train.seq_len=500"], r"would make no update: .* = 0.60"),  # 150 x 8 / (4 x 500)
+                         (["train.prefill=300"], "would make no update")):
         with pytest.raises(rpwd.RpwdError, match=needle):
             rpwd.load_config("smoke", overrides=sets)
     for preset in ("smoke", "cpu", "paper"):  # and every shipped block is within range
@@ -1536,6 +1550,14 @@ def test_counts_out_of_range_are_refused():
             for method in rpwd.METHODS:
                 rpwd.load_config(preset, task, method)
     rpwd.load_config("smoke", overrides=["train.gamma=1", "train.prefill=0", "model.layers=0", "env.bev_size=8"])
+
+
+def test_train_checks_a_config_changed_in_code(tmp_path):
+    cfg = rpwd.load_config("smoke", overrides=[f"out={tmp_path}"])
+    cfg.train.batch_size = 0  # as a notebook might, after load_config checked it
+    with pytest.raises(rpwd.RpwdError, match="train.batch_size must be >= 1, got 0"):
+        rpwd.train(cfg)
+    assert list(tmp_path.iterdir()) == []  # before any run directory
     with pytest.raises(rpwd.RpwdError, match=r"train.scripted_envs must be in \[0, train.envs - 1\] = \[0, 0\]"):
         rpwd.load_config("smoke", overrides=["train.scripted_envs=1"])  # the smoke preset steps one env
 
