@@ -2607,10 +2607,11 @@ def policy_episodes(agent: Agent, cfg: Config, split: str, episodes: int | None,
              "route": routes[e % len(routes)]} for e, ep in enumerate(eps)]
 
 
-def read_metrics(path: Path, cut_tail: bool = False) -> list[tuple[str, dict]]:
-    """metrics.jsonl's (line, row) pairs. cut_tail=True drops a last line cut short (a write that ran out of disk):
-    resuming redoes every row after its checkpoint anyway. Any other unreadable line fails with its number."""
-    lines = [line for line in path.read_text().splitlines() if line]
+def read_jsonl(path: Path, cut_tail: bool = False) -> list[tuple[str, dict]]:
+    """A JSON-lines file's (line, row) pairs (metrics.jsonl, matrix_log.jsonl). cut_tail=True drops a last line cut
+    short (a write that ran out of disk): resuming redoes every row after its checkpoint anyway. Any other
+    unreadable line fails with its number."""
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
     out = []
     for i, line in enumerate(lines, 1):
         try:
@@ -2668,7 +2669,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             her_rng.bit_generator.state = ck["rng"]["her"]
         torch.set_rng_state(ck["rng"]["torch"])
         mpath = rd / "metrics.jsonl"  # rows logged after the checkpoint are redone from here
-        kept = [l for l, row in read_metrics(mpath, cut_tail=True) if row["step"] <= st["step"]] if mpath.exists() else []
+        kept = [l for l, row in read_jsonl(mpath, cut_tail=True) if row["step"] <= st["step"]] if mpath.exists() else []
         write_text_atomic(mpath, "".join(l + "\n" for l in kept))
         # the run describes itself: config.yaml is what it now runs under (only resume-free keys can differ),
         # argv.json keeps the first command and adds each resuming one
@@ -2966,7 +2967,7 @@ def open_loop(agent: Agent, episode: dict, context: int = 5, horizon: int = 15) 
 
 def metrics_rows(run_dir: str | Path, key: str | None = None) -> list[dict]:
     """A run's metrics.jsonl rows, or only those that log `key` (e.g. "eval/success", "train/success")."""
-    rows = [r for _, r in read_metrics(resolve(run_dir) / "metrics.jsonl")]
+    rows = [r for _, r in read_jsonl(resolve(run_dir) / "metrics.jsonl")]
     return rows if key is None else [r for r in rows if key in r]
 
 
@@ -3301,7 +3302,7 @@ def matrix_hours(runs: str | Path) -> dict | None:
     log = resolve(runs) / "matrix_log.jsonl"
     if not log.exists():
         return None
-    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    rows = [row for _, row in read_jsonl(log)]
     busy, reached = 0.0, -math.inf  # the union of the [start, end]: in start order, each adds what lies past
     for start, end in sorted((r["start"], r["end"]) for r in rows):  # the furthest end so far
         busy += max(0.0, end - max(start, reached))

@@ -508,7 +508,7 @@ def test_unreadable_files_and_paths_are_one_line(smoke_teacher, tmp_path, capsys
     with pytest.raises(rpwd.RpwdError, match=f"unreadable row 2 of {re.escape(str(rd))}"):
         rpwd.metrics_rows(rd)
     with pytest.raises(rpwd.RpwdError, match="unreadable row 2 of"):  # only a last row may be cut, and only on resume
-        rpwd.read_metrics(rd / "metrics.jsonl", cut_tail=True)
+        rpwd.read_jsonl(rd / "metrics.jsonl", cut_tail=True)
     (tmp_path / "afile").write_text("")
     assert rpwd.main(["--stage", "render", "--out", str(tmp_path / "afile")]) == 2
     err = capsys.readouterr().err
