@@ -2402,9 +2402,12 @@ def load_teacher(cfg: Config) -> Agent:
     diff = [f"{k} {theirs[k]} (teacher) vs {mine[k]} (student)" for k in mine if mine[k] != theirs[k]]
     if diff:
         raise RpwdError(f"teacher {path} has other latent sizes: {', '.join(diff)}")
-    run_ck = path.parent / "checkpoint.pt"  # the teacher run's own progress (best.pt's is that of its best evaluation)
-    run = load_checkpoint(run_ck, mmap=True)["state"] if path.name == "best.pt" and run_ck.exists() else ck["state"]
-    if not run["finished"]:  # killed part-way, or still training beside this student
+    # the teacher run's own progress: best.pt's state is that of its best evaluation, so read it from checkpoint.pt
+    # beside it; a best.pt alone leaves it unknown (None)
+    run_ck = path.parent / "checkpoint.pt"
+    run = (ck["state"] if path.name != "best.pt" else
+           load_checkpoint(run_ck, mmap=True)["state"] if run_ck.exists() else {"finished": None})
+    if run["finished"] is False:  # killed part-way, or still training beside this student
         print(f"note: the teacher's run {path.parent} has not finished (env step {run['step']} of "
               f"{tcfg.train.env_steps}); this student reads it part-way. Rerun the teacher's command to finish it",
               file=sys.stderr)

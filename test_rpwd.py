@@ -1489,6 +1489,8 @@ def test_teacher_given_as_a_run_directory_reads_its_best_and_its_final_weights_s
     err = capsys.readouterr().err
     assert f"the teacher's run {rd} has not finished (env step {ck['state']['step']} of 300)" in err
     assert len(err.strip().splitlines()) == 1
+    (rd / "checkpoint.pt").unlink()  # a best.pt on its own: its run's progress is unknown, so no note
+    assert rpwd.load_teacher(cfg(rd / "best.pt")).source["run_finished"] is None and capsys.readouterr().err == ""
 
 
 def test_a_teacher_given_to_a_method_that_reads_none_is_refused(tmp_path):
