@@ -3889,11 +3889,19 @@ def run_notebook(path: str | Path = ROOT / "tutorial.ipynb", timeout: int = 7200
     reader sees the plots without running anything. Runs under runs/ are reused; missing ones train."""
     import nbformat
     from nbclient import NotebookClient
+    from nbclient.exceptions import CellExecutionError, DeadKernelError
     path = resolve(path)
     nb = nbformat.read(path, as_version=4)
     for key in ("RPWD_SMOKE", "RPWD_OUT"):  # the kernel inherits the environment: no smoke outputs
         os.environ.pop(key, None)
-    NotebookClient(nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+    kept = f"{path.name} is unchanged and runs/ keeps what trained: rerun to go on"
+    try:
+        NotebookClient(nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+    except CellExecutionError as e:  # its message holds the cell's whole traceback; the last line names the error
+        raise RpwdError(f"a cell of {path.name} failed ({e.ename}: {e.evalue.splitlines()[-1] if e.evalue else ''}); "
+                        f"{kept}") from None
+    except DeadKernelError:
+        raise RpwdError(f"the kernel running {path.name} died (killed, or out of memory); {kept}") from None
     nbformat.write(nb, path)
     return path
 
@@ -4037,6 +4045,9 @@ def main(argv=None) -> int:
             cv2.imwrite(str(path), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
             print(f"wrote {path}")
         elif args.stage == "notebook":
+            if args.preset != "cpu" or args.set or args.out:  # the notebook chooses its own (RPWD_SMOKE, RPWD_OUT)
+                raise RpwdError("--stage notebook remakes the tutorial's committed outputs at the cpu preset and takes "
+                                "no --preset, --set or --out; RPWD_SMOKE=1 runs it with tiny networks (its first cell)")
             print(f"wrote the outputs of {run_notebook()}")
         elif args.stage == "explore":
             sets = parse_sets(args.set)

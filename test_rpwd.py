@@ -1799,6 +1799,21 @@ def test_notebook_runs_top_to_bottom(tmp_path, monkeypatch):
     assert images >= 6
 
 
+def test_a_failing_notebook_cell_is_one_line_and_leaves_the_file(tmp_path, capsys):
+    import nbformat
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell("x = 1"),
+                                         nbformat.v4.new_code_cell("raise ValueError('no teacher here')")])
+    path = tmp_path / "nb.ipynb"
+    nbformat.write(nb, path)
+    before = path.read_text()
+    with pytest.raises(rpwd.RpwdError, match=r"^a cell of nb.ipynb failed \(ValueError: no teacher here\); nb.ipynb is "
+                                             r"unchanged and runs/ keeps what trained"):
+        rpwd.run_notebook(path, timeout=120)
+    assert path.read_text() == before
+    assert rpwd.main(["--stage", "notebook", "--preset", "smoke"]) == 2  # the notebook picks its own preset
+    assert "takes no --preset, --set or --out; RPWD_SMOKE=1" in capsys.readouterr().err
+
+
 def test_committed_notebook_shows_its_outputs():
     import nbformat
     path = ROOT / "tutorial.ipynb"
