@@ -390,9 +390,12 @@ def _field_types(cls) -> dict[str, Any]:
 
 
 def _coerce(key: str, value: Any, typ: Any) -> Any:
-    """Check one value against its dataclass type; ints are accepted where floats are asked for."""
+    """Check one value against its dataclass type; ints are accepted where floats are asked for, and whole floats
+    where ints are (`--set train.env_steps=5e4` reads as 50000.0)."""
     if typ is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
+    if typ is int and isinstance(value, float) and value.is_integer():
+        return int(value)
     if typ is str and isinstance(value, bool):  # YAML reads `true` as a bool; str knobs like train.bf16 take it
         return str(value).lower()
     if typ in (int, float, str, bool):

@@ -1552,6 +1552,10 @@ def test_counts_out_of_range_are_refused():
             for method in rpwd.METHODS:
                 rpwd.load_config(preset, task, method)
     rpwd.load_config("smoke", overrides=["train.gamma=1", "train.prefill=0", "model.layers=0", "env.bev_size=8"])
+    steps = rpwd.load_config("smoke", overrides=["train.env_steps=5e2"]).train.env_steps  # a whole float is an int
+    assert steps == 500 and type(steps) is int
+    with pytest.raises(rpwd.RpwdError, match="'train.env_steps' wants int, got 300.5"):
+        rpwd.load_config("smoke", overrides=["train.env_steps=300.5"])
 
 
 def test_train_checks_a_config_changed_in_code(tmp_path):
