@@ -82,6 +82,11 @@ def check_choice(name: str, value: Any, choices) -> None:
         raise RpwdError(f"unknown {name} {value!r}; choose one of: {', '.join(map(str, choices))}")
 
 
+def check_at_least(name: str, value, lo=1) -> None:
+    if not value >= lo:  # (so a NaN fails too)
+        raise RpwdError(f"{name} must be >= {lo}, got {value}")
+
+
 def read_json(path: Path) -> Any:
     """A JSON file the kit wrote (eval.json, argv.json, summary.json); one cut short or edited into bad JSON fails
     with its path, not a traceback."""
@@ -2331,6 +2336,16 @@ def agent_file(run: str | Path) -> Path:
     return rd / "best.pt" if (rd / "best.pt").exists() else rd / "checkpoint.pt"
 
 
+def run_progress(agent_path: Path, ck: dict) -> dict | None:
+    """The state (step, finished) of the run an agent file belongs to, given that file's checkpoint: best.pt's own
+    is that of its best evaluation, so the run's is checkpoint.pt's beside it, mapped rather than read; None for a
+    best.pt with no checkpoint.pt beside it."""
+    if agent_path.name != "best.pt":
+        return ck["state"]
+    run_ck = agent_path.parent / "checkpoint.pt"
+    return load_checkpoint(run_ck, mmap=True)["state"] if run_ck.exists() else None
+
+
 def teacher_path(cfg: Config) -> Path:
     """The teacher's file: cfg.teacher as given, or through agent_file where it names a run directory, else the
     same seed's dense run under cfg.out through agent_file (best.pt where the teacher kept its best)."""
@@ -2405,11 +2420,7 @@ def load_teacher(cfg: Config) -> Agent:
     diff = [f"{k} {theirs[k]} (teacher) vs {mine[k]} (student)" for k in mine if mine[k] != theirs[k]]
     if diff:
         raise RpwdError(f"teacher {path} has other latent sizes: {', '.join(diff)}")
-    # the teacher run's own progress: best.pt's state is that of its best evaluation, so read it from checkpoint.pt
-    # beside it; a best.pt alone leaves it unknown (None)
-    run_ck = path.parent / "checkpoint.pt"
-    run = (ck["state"] if path.name != "best.pt" else
-           load_checkpoint(run_ck, mmap=True)["state"] if run_ck.exists() else {"finished": None})
+    run = run_progress(path, ck) or {"finished": None}  # a best.pt alone: its run's progress is unknown
     if run["finished"] is False:  # killed part-way, or still training beside this student
         print(f"note: the teacher's run {path.parent} has not finished (env step {run['step']} of "
               f"{tcfg.train.env_steps}); this student reads it part-way. Rerun the teacher's command to finish it",
@@ -2877,12 +2888,14 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
     run_dir/eval.json; progress=True shows a progress line over all its episodes (minutes at the cpu preset)."""
     check_choice("split", split, SPLITS + ("both",))
     for name, n in (("episodes", episodes), ("per_route", per_route)):
-        if n is not None and n < 1:
-            raise RpwdError(f"evaluation {name} must be >= 1, got {n}")
+        if n is not None:
+            check_at_least(f"evaluation {name}", n)
     rd = resolve(run_dir)
     agent, cfg, ck = load_agent(rd)
     kept = agent_file(rd)  # the file load_agent read; the run's own progress is checkpoint.pt's
-    run_state = load_checkpoint(rd / "checkpoint.pt", mmap=True)["state"] if kept.name == "best.pt" else ck["state"]
+    run_state = run_progress(kept, ck)
+    if run_state is None:  # a best.pt alone: the evaluation reports its run's progress, which only checkpoint.pt holds
+        raise RpwdError(f"no checkpoint at {rd / 'checkpoint.pt'}")
     per_route = cfg.train.eval_per_route if per_route is None else per_route
     torch.manual_seed(seed)
     result = {"run": str(rd), "task": cfg.task, "method": cfg.method, "seed": cfg.seed, "env_steps": run_state["step"],
@@ -3485,8 +3498,7 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     slow each other several times over), its output in <run>/log.txt; a student starts once its teacher is
     done. Each cell that ran (trained, evaluated or was stopped) logs its start and end to
     <out>/matrix_log.jsonl. Stopping the matrix stops its cells."""
-    if jobs < 1:
-        raise RpwdError(f"matrix jobs must be >= 1, got {jobs}")
+    check_at_least("matrix jobs", jobs)
     plan, outp = matrix_plan(seeds, tasks, methods), resolve(out)
     outp.mkdir(parents=True, exist_ok=True)
 
@@ -3586,8 +3598,7 @@ def explore(tasks=TASKS, episodes: int = 300, seed: int = 0, **overrides) -> dic
     """How often a uniformly random driver (the prefill policy) meets the sparse goal: whether a sparse
     student can learn at all. Per task and split: success %, distance driven, episode length, terminations.
     With overtake, also the dense reward's audit of scripted behaviours (reward_audit). overrides: EnvConfig."""
-    if episodes < 1:
-        raise RpwdError(f"explore episodes must be >= 1, got {episodes}")
+    check_at_least("explore episodes", episodes)
     out = {"policy": "uniform over the 10 actions (the prefill policy is the same)", "episodes": episodes,
            "seed": seed, "env_overrides": overrides, "tasks": {}}
     for task in tasks:
@@ -4082,10 +4093,7 @@ def main(argv=None) -> int:
     except BrokenPipeError:  # `--stage compare | head`: the reader has what it wanted and left
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the final flush does not raise again
         return 141  # 128 + SIGPIPE, what a shell reports for a command whose pipe closed
-    except RpwdError as e:
-        sys.stderr.write(f"rpwd: error: {e}\n")
-        return 2
-    except OSError as e:  # the file system said no: --out on a file, a read-only directory, a full disk
+    except (RpwdError, OSError) as e:  # bad input, or a file system that said no (--out on a file, a full disk)
         sys.stderr.write(f"rpwd: error: {e}\n")
         return 2
     except KeyboardInterrupt:
