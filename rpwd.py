@@ -548,6 +548,18 @@ def check_config(cfg) -> None:
         raise RpwdError(f"the run would make no update: (train.env_steps {tr.env_steps} - train.prefill {tr.prefill}) x "
                         f"train.train_ratio {tr.train_ratio:g} / ({base_batch * k_plus_1} sequences a batch x "
                         f"train.seq_len {tr.seq_len}) = {updates:.2f}")
+    # replay keeps one ring per env (Replay's streams) and samples whole sequences within one ring, so each ring
+    # must hold one; else the first update fails seconds into the run, after its directory is made
+    if tr.replay_capacity // tr.envs < tr.seq_len:
+        raise RpwdError(f"train.replay_capacity {tr.replay_capacity} is {tr.replay_capacity // tr.envs} steps per env "
+                        f"over train.envs {tr.envs}, fewer than one sequence of train.seq_len {tr.seq_len}")
+    # train()'s credit reaches 1 in round r = ceil((prefill + per-update steps / ratio) / envs), when each ring holds
+    # its reset frame and r steps (more only where an episode ended that soon)
+    rounds = math.ceil((tr.prefill + base_batch * k_plus_1 * tr.seq_len / tr.train_ratio) / tr.envs)
+    if rounds + 1 < tr.seq_len:
+        raise RpwdError(f"the first update would come after {rounds} steps of each env, before its replay holds one "
+                        f"sequence of train.seq_len {tr.seq_len}: raise train.prefill to at least "
+                        f"{tr.envs * (tr.seq_len - 1)} (train.envs x (train.seq_len - 1)), got {tr.prefill}")
 
 
 def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",

@@ -1544,14 +1544,21 @@ def test_counts_out_of_range_are_refused():
                          (["env.bev_size=48"], "env.bev_size must be a power of two >= 8"),
                          (["env.bev_size=4"], "env.bev_size must be a power of two >= 8"),
                          (["train.seq_len=500"], r"would make no update: .* = 0.60"),  # 150 x 8 / (4 x 500)
-                         (["train.prefill=300"], "would make no update")):
+                         (["train.prefill=300"], "would make no update"),
+                         # a replay ring per env that cannot hold one sequence, or a first update before it holds
+                         # one (the smoke preset: 1 env, 4 x 8 steps an update at ratio 8, so round ceil(prefill + 4))
+                         (["train.replay_capacity=7"], "7 steps per env over train.envs 1, fewer than one sequence"),
+                         (["train.prefill=2"], r"first update would come after 6 steps of each env, .* at least 7"),
+                         (["train.prefill=0"], "first update would come after 4 steps of each env")):
         with pytest.raises(rpwd.RpwdError, match=needle):
             rpwd.load_config("smoke", overrides=sets)
     for preset in ("smoke", "cpu", "paper"):  # and every shipped block is within range
         for task in rpwd.TASKS:
             for method in rpwd.METHODS:
                 rpwd.load_config(preset, task, method)
-    rpwd.load_config("smoke", overrides=["train.gamma=1", "train.prefill=0", "model.layers=0", "env.bev_size=8"])
+    rpwd.load_config("smoke", overrides=["train.gamma=1", "model.layers=0", "env.bev_size=8", "train.replay_capacity=8"])
+    rpwd.load_config("smoke", overrides=["train.prefill=3"])  # round 7: the reset frame and 7 steps, one sequence
+    rpwd.load_config("smoke", overrides=["train.prefill=0", "train.train_ratio=1"])  # no prefill, first update at 32
     steps = rpwd.load_config("smoke", overrides=["train.env_steps=5e2"]).train.env_steps  # a whole float is an int
     assert steps == 500 and type(steps) is int
     with pytest.raises(rpwd.RpwdError, match="'train.env_steps' wants int, got 300.5"):
