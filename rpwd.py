@@ -460,6 +460,24 @@ def parse_sets(pairs: list[str] | None) -> dict:
     return out
 
 
+def as_overrides(overrides: dict | list | tuple | None) -> dict:
+    """load_config's overrides -> a nested dict: a list of --set's 'key=value' strings, or a dict, nested
+    ({'train': {'env_steps': 5000}}) or with --set's dotted keys ({'train.env_steps': 5000})."""
+    if isinstance(overrides, (list, tuple)):
+        return parse_sets(list(overrides))
+    if overrides is not None and not isinstance(overrides, dict):
+        raise RpwdError(f"overrides must be a dict or a list of 'key=value' strings, got {type(overrides).__name__} "
+                        f"{overrides!r}")
+    out: dict = {}
+    for key, value in (overrides or {}).items():
+        *parents, leaf = str(key).split(".")
+        for p in reversed(parents):
+            value = {leaf: value}
+            leaf = p
+        out = merge(out, {leaf: value})
+    return out
+
+
 def _at_least(lo):
     return f">= {lo}", lambda v: v >= lo
 
@@ -563,7 +581,7 @@ def check_config(cfg) -> None:
 
 
 def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
-                overrides: dict | list | None = None) -> Config:
+                overrides: dict | list | tuple | None = None) -> Config:
     """Merge configs.yaml blocks defaults -> preset -> task -> the preset's own block for that task
     (presets.<preset>.tasks.<task>: a budget that belongs to one preset and one task) -> method -> that block's
     own block for the method (presets.<preset>.tasks.<task>.methods.<method>: e.g. the overtake teacher's levers,
@@ -587,7 +605,7 @@ def load_config(preset: str = "cpu", task: str = "lane", method: str = "dense",
     data = merge(data, blocks["methods"][method] or {})
     data = merge(data, task_methods.get(method) or {})
     data = merge(data, {"preset": preset, "task": task, "method": method})
-    data = merge(data, parse_sets(overrides) if isinstance(overrides, list) else (overrides or {}))
+    data = merge(data, as_overrides(overrides))
     cfg = build_dataclass(Config, data)
     check_config(cfg)
     return cfg

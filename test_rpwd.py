@@ -1516,6 +1516,20 @@ def test_repeated_set_flags_all_apply():
     assert (cfg.train.threads, cfg.train.env_steps, cfg.model.deter) == (1, 400, 24)
 
 
+def test_load_config_takes_overrides_nested_dotted_or_as_set_strings():
+    # the API's overrides: a nested dict, --set's dotted keys in a dict, or --set's strings in a list or tuple
+    for overrides in ({"train": {"env_steps": 5000}, "seed": 3}, {"train.env_steps": 5000, "seed": 3},
+                      ["train.env_steps=5000", "seed=3"], ("train.env_steps=5000", "seed=3")):
+        cfg = rpwd.load_config("smoke", overrides=overrides)
+        assert (cfg.train.env_steps, cfg.train.prefill, cfg.seed) == (5000, 150, 3), overrides
+    cfg = rpwd.load_config("smoke", overrides={"train.env_steps": 5000, "train": {"prefill": 100}})
+    assert (cfg.train.env_steps, cfg.train.prefill) == (5000, 100)  # both spellings of one block merge
+    with pytest.raises(rpwd.RpwdError, match="unknown config key 'train.nope'"):
+        rpwd.load_config("smoke", overrides={"train.nope": 1})
+    with pytest.raises(rpwd.RpwdError, match="overrides must be a dict or a list of 'key=value' strings, got str"):
+        rpwd.load_config("smoke", overrides="train.env_steps=5000")
+
+
 def test_cli_rejects_unknown_keys_and_types(tmp_path):
     for sets, needle in ((["train.nope=1"], "train.nope"), (["train.batch_size=big"], "wants int"),
                          (["method_cfg.reward=shaped"], "dense, sparse"), (["distill.deter_norm=l2"], "mean, sum")):
