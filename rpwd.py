@@ -315,7 +315,7 @@ class MethodConfig:
         return self.reward == "sparse"
 
     @property
-    def uses_teacher(self) -> bool:  # the run loads the frozen teacher (train.teacher or its default)
+    def uses_teacher(self) -> bool:  # the run loads the frozen teacher (cfg.teacher, --teacher, or its default path)
         return self.distill or self.init_from_teacher or self.policy_distill
 
 
