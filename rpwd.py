@@ -4097,8 +4097,8 @@ def main(argv=None) -> int:
             sets = parse_sets(args.set)
             if set(sets) - {"env"}:
                 raise RpwdError(f"explore takes only env.* settings, got {', '.join(sorted(set(sets) - {'env'}))}")
-            res = explore((args.task,) if args.task else TASKS, episodes=300 if args.episodes is None else args.episodes,
-                          seed=args.seed, **sets.get("env", {}))
+            counts = {} if args.episodes is None else {"episodes": args.episodes}  # else explore()'s own default
+            res = explore((args.task,) if args.task else TASKS, seed=args.seed, **counts, **sets.get("env", {}))
             res = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(), **res}
             path = resolve(args.out or "results") / "explore.json"
             path.parent.mkdir(parents=True, exist_ok=True)
