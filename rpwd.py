@@ -3505,10 +3505,15 @@ def matrix_plan(seeds=(0, 1, 2), tasks=TASKS, methods=None) -> list[tuple[str, s
     return [c for c in plan if methods is None or c[1] in methods or c[1] == "dense"]
 
 
+def matrix_config(preset: str, task: str, method: str, seed: int, out: str = "runs",
+                  overrides: list | None = None) -> Config:
+    return load_config(preset, task, method, merge({"seed": seed, "out": out}, parse_sets(overrides)))
+
+
 def matrix_job(preset: str, task: str, method: str, seed: int, out: str = "runs", overrides: list | None = None) -> Path:
     """One cell of the matrix: train (resuming, or skipping a finished run), then evaluate and plot its
     curves (as --stage eval does) unless eval.json is newer than the checkpoint."""
-    cfg = load_config(preset, task, method, merge({"seed": seed, "out": out}, parse_sets(overrides)))
+    cfg = matrix_config(preset, task, method, seed, out, overrides)
     stage = ["--stage", "teacher"] if method == "dense" else ["--stage", "student", "--method", method]
     argv = ["rpwd.py", *stage, "--task", task, "--preset", preset, "--seed", str(seed), "--out", str(out)]
     rd = train(cfg, argv=argv + (["--set", *overrides] if overrides else []))  # the cell as one CLI command
@@ -3529,7 +3534,18 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     done. Each cell that ran (trained, evaluated or was stopped) logs its start and end to
     <out>/matrix_log.jsonl. Stopping the matrix stops its cells."""
     check_at_least("matrix jobs", jobs)
+    for task in tasks:
+        check_choice("matrix task", task, TASKS)
     plan, outp = matrix_plan(seeds, tasks, methods), resolve(out)
+    for method in methods or ():  # a method with no cell would drop out of the matrix unsaid
+        check_choice("matrix method", method, METHODS)
+        if not any(c[1] == method for c in plan):
+            raise RpwdError(f"matrix method {method} has no cell on task(s) {', '.join(tasks)} "
+                            f"(the ablations {', '.join(ABLATIONS)} run on lane only)")
+    if not plan:
+        raise RpwdError("the matrix has no cell: give at least one seed and one task")
+    for cell in plan:  # every cell's config is checked before the first trains: a bad --set fails now, not hours in
+        matrix_config(preset, *cell, out, overrides)
     outp.mkdir(parents=True, exist_ok=True)
 
     def files(cell) -> tuple:  # what a cell's work leaves: a newer checkpoint or eval.json

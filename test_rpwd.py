@@ -1733,6 +1733,21 @@ def test_matrix_jobs_run_cells_in_parallel_with_the_serial_losses(tmp_path, monk
     assert rpwd.config_from_args(rpwd.parse_args(argv[1:]), "sparse").seed == 1  # the cell as one CLI command
 
 
+def test_matrix_refuses_a_bad_plan_before_any_cell(tmp_path):
+    out, res = tmp_path / "runs", tmp_path / "res"
+    for kw, needle in ((dict(methods=["sparse_dd"]), "unknown matrix method 'sparse_dd'"),
+                       (dict(tasks=["merge"]), "unknown matrix task 'merge'"),
+                       (dict(tasks=["overtake"], methods=["sparse_init"]), "sparse_init has no cell on task.s. overtake"),
+                       (dict(seeds=[]), "the matrix has no cell"),
+                       (dict(seeds=[0, -1]), "seed must be >= 0, got -1"),
+                       # valid for the teachers, but HER's 101 sequences a batch make no update in 10 steps: the
+                       # matrix used to train all six teachers before its first HER cell failed
+                       (dict(overrides=["her.k=100", "train.env_steps=160"]), "would make no update")):
+        with pytest.raises(rpwd.RpwdError, match=needle):
+            rpwd.matrix("smoke", out=str(out), results=str(res), **kw)
+    assert list(tmp_path.iterdir()) == []  # refused before any directory
+
+
 def test_matrix_cli_writes_its_report_where_results_says(tmp_path, monkeypatch):
     seen = {}
     monkeypatch.setattr(rpwd, "matrix", lambda *a, **k: seen.update(k))
