@@ -2677,12 +2677,12 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise RpwdError(f"device {cfg.device!r} asked for, but torch sees no CUDA device; use --device cpu")
     rd = run_dir(cfg)
-    rd.mkdir(parents=True, exist_ok=True)
     ckpt_path = rd / "checkpoint.pt"
     torch.set_num_threads(tr.threads)
     torch.manual_seed(cfg.seed)
     label = f"{cfg.method} {cfg.task} seed{cfg.seed}"
     teacher = load_teacher(cfg) if mc.uses_teacher else None
+    rd.mkdir(parents=True, exist_ok=True)  # after the teacher: a refused one leaves no empty run directory
     agent = Agent(cfg)
     envs = [make_env(cfg.task, "train", mc.reward, **dataclasses.asdict(cfg.env)) for _ in range(tr.envs)]
     replay = Replay(tr.replay_capacity, envs[0].observation_space["bev"].shape, cfg.seed, tr.prioritized, tr.alpha,

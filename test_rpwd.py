@@ -1450,6 +1450,7 @@ def test_corrupt_and_mismatched_checkpoints_are_refused(smoke_teacher, tmp_path)
     r = cli("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path / "o"),
             "--teacher", str(teacher), "--set", "model.deter=48")
     assert r.returncode == 2 and "deter 32 (teacher) vs 48 (student)" in r.stderr
+    assert not (tmp_path / "o").exists()  # a refused teacher leaves no empty run directory
 
 
 def test_checkpoint_from_other_networks_is_refused_in_one_line(smoke_teacher, tmp_path):
@@ -1507,6 +1508,7 @@ def test_distillation_without_a_teacher_names_the_command(tmp_path):
     r = cli("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path))
     assert r.returncode == 2 and "python rpwd.py --stage teacher --task lane --preset smoke --seed 0" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []  # nor an empty run directory
 
 
 def test_repeated_set_flags_all_apply():
