@@ -446,18 +446,21 @@ def parse_sets(pairs: list[str] | None) -> dict:
         if "=" not in pair:
             raise RpwdError(f"--set wants key=value, got {pair!r}")
         key, raw = pair.split("=", 1)
-        node = out
-        *parents, leaf = key.strip().split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
         value = yaml.safe_load(raw)
         if isinstance(value, str):  # YAML 1.1 reads 3e-4 as a string; numbers should be numbers
             try:
                 value = float(value)
             except ValueError:
                 pass
-        node[leaf] = value
+        out = merge(out, nested(key.strip(), value))
     return out
+
+
+def nested(key: str, value) -> dict:
+    """'train.env_steps', 5000 -> {'train': {'env_steps': 5000}}."""
+    for part in reversed(key.split(".")):
+        value = {part: value}
+    return value
 
 
 def as_overrides(overrides: dict | list | tuple | None) -> dict:
@@ -470,11 +473,7 @@ def as_overrides(overrides: dict | list | tuple | None) -> dict:
                         f"{overrides!r}")
     out: dict = {}
     for key, value in (overrides or {}).items():
-        *parents, leaf = str(key).split(".")
-        for p in reversed(parents):
-            value = {leaf: value}
-            leaf = p
-        out = merge(out, {leaf: value})
+        out = merge(out, nested(str(key), value))
     return out
 
 
