@@ -2388,7 +2388,11 @@ def write_atomic(path: Path, write) -> None:
     """write(tmp) fills a temp file in the same folder, then it is renamed over `path`: a kill mid-write leaves
     the previous file, never a truncated one."""
     tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
+    try:
+        write(tmp)
+    except BaseException:  # a full disk or Ctrl-C mid-write: the part written would only hold its space
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
 
 

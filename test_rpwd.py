@@ -1417,6 +1417,14 @@ def test_write_text_atomic_keeps_the_previous_file_when_killed(tmp_path, monkeyp
     rpwd.write_text_atomic(path, '{"new": 2}')
     assert json.loads(path.read_text()) == {"new": 2} and not (tmp_path / "eval.json.tmp").exists()
 
+    def disk_full(tmp):  # a write that fails part-way (ENOSPC) leaves no partial temp file holding the space
+        tmp.write_bytes(b"x" * 1000)
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError):
+        rpwd.write_atomic(path, disk_full)
+    assert json.loads(path.read_text()) == {"new": 2} and not (tmp_path / "eval.json.tmp").exists()
+
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     calls = {"n": 0}
