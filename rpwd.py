@@ -40,6 +40,7 @@ agent -> training -> evaluation/report/matrix -> bench/explore/render/notebook -
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
@@ -2396,6 +2397,31 @@ def write_atomic(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
+@contextlib.contextmanager
+def stop_at_round_end():
+    """During training, SIGINT (Ctrl-C) and SIGTERM (a scheduler, `kill`, `timeout`) ask the loop to finish the env
+    round under way, write a checkpoint and stop, instead of losing the work since the last one; a second signal
+    stops at once. Yields the list the signal's name is appended to. An ignored SIGINT (a background job's) stays
+    ignored; off the main thread, where Python runs no handlers, nothing changes."""
+    asked: list[str] = []
+
+    def handler(signum, frame):
+        if asked:
+            raise KeyboardInterrupt
+        asked.append(signal.Signals(signum).name)
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            if signal.getsignal(sig) is not signal.SIG_IGN:
+                previous[sig] = signal.signal(sig, handler)
+    try:
+        yield asked
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, signal.SIG_DFL if h is None else h)
+
+
 def save_checkpoint(path: Path, payload: dict) -> None:
     write_atomic(path, lambda tmp: torch.save(payload, tmp))
 
@@ -2766,92 +2792,101 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     infos = [None] * tr.envs  # each env's last info: what a scripted driver reads
     n_script = tr.scripted_envs if mc.demos else 0
     crossed = lambda every, before: st["step"] // every > before // every or st["step"] >= tr.env_steps
-    while st["step"] < tr.env_steps:
-        first = np.zeros(tr.envs, bool)
-        for k, env in enumerate(envs):
-            if obs[k] is None:
-                obs[k], infos[k] = env.reset(seed=cfg.seed * 100_003 + st["resets"])
-                st["resets"] += 1
-                ep_ret[k], first[k] = 0.0, True
-                replay.add_step(obs[k], infos[k], first=True, stream=k)
-        if st["step"] < tr.prefill:
-            acts = rng.integers(N_ACTIONS, size=tr.envs)
-        else:
-            if prog.phase != "train":
-                prog.start_phase("train", st["step"], st["updates"])
-            acts, pstate = agent.act(stack_obs(obs), pstate, first)
-        if n_script:  # the scripted driver's actions replace the agent's there (and in its filter's prev action)
-            noise, random_acts = rng.random(n_script) < tr.scripted_eps, rng.integers(N_ACTIONS, size=n_script)
-            for k in range(n_script):
-                acts[k] = random_acts[k] if noise[k] else scripted_action(cfg.task, infos[k], cfg.env.lane_width)
-            if pstate is not None:
-                pstate = (*pstate[:2], F.one_hot(torch.as_tensor(acts, device=agent.device), N_ACTIONS).float())
-        before = st["step"]
-        for k, env in enumerate(envs[:tr.env_steps - st["step"]]):  # the last round may step fewer envs
-            o, r, term, trunc, info = env.step(int(acts[k]))
-            st["step"] += 1
-            ep_ret[k] += r
-            replay.add_step(o, info, int(acts[k]), r, terminal=term, stream=k)
-            obs[k], infos[k] = o, info
-            if term or trunc:
-                st["episodes"] += 1
-                if k >= n_script:  # the agent's own episodes only
-                    recent = (recent + [(ep_ret[k], float(info["success"]))])[-20:]
-                obs[k] = None
-        st["credit"] += max(0, st["step"] - max(before, tr.prefill)) * tr.train_ratio / per_update
-        while st["credit"] >= 1.0:
-            seq, starts, weights = replay.sample(base_batch, tr.seq_len, tr.terminal_frac, tr.reward_frac,
-                                                 tr.unbias_heads)
-            if mc.her:
-                seq, used, free = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env,
-                                            cfg.her.min_goal_dist, cfg.her.mask_after_success)
-                weights = np.repeat(weights, k_plus_1)
-            events = batch_events(seq)
-            lr = actor_lr(tr, st["step"])
-            for g in agent.opt_actor.param_groups:
-                g["lr"] = lr
-            logs, seq_loss = agent.update(seq, weights if tr.prioritized else None,
-                                          where=f"update {st['updates'] + 1} of {ckpt_path.parent}")
-            logs.update(events)
-            logs["ac/lr"] = lr
-            if mc.her:
-                logs["her/used"] = used  # copies not masked out by her.min_goal_dist
-                logs["her/free"] = free  # of those, relabelled successes a car standing still would also get
-            replay.update_priorities(starts, seq_loss[::k_plus_1])
-            st["credit"] -= 1.0
-            st["updates"] += 1
-            for k, v in logs.items():
-                sums[k] = sums.get(k, 0.0) + v
-            n_sums += 1
-            if st["updates"] % tr.ckpt_every == 0 or time.time() - last_ckpt[0] > 60 * tr.ckpt_minutes:
+    with stop_at_round_end() as asked:  # a Ctrl-C or a scheduler's SIGTERM stops after a checkpoint
+        while st["step"] < tr.env_steps:
+            first = np.zeros(tr.envs, bool)
+            for k, env in enumerate(envs):
+                if obs[k] is None:
+                    obs[k], infos[k] = env.reset(seed=cfg.seed * 100_003 + st["resets"])
+                    st["resets"] += 1
+                    ep_ret[k], first[k] = 0.0, True
+                    replay.add_step(obs[k], infos[k], first=True, stream=k)
+            if st["step"] < tr.prefill:
+                acts = rng.integers(N_ACTIONS, size=tr.envs)
+            else:
+                if prog.phase != "train":
+                    prog.start_phase("train", st["step"], st["updates"])
+                acts, pstate = agent.act(stack_obs(obs), pstate, first)
+            if n_script:  # the scripted driver's actions replace the agent's there (and in its filter's prev action)
+                noise, random_acts = rng.random(n_script) < tr.scripted_eps, rng.integers(N_ACTIONS, size=n_script)
+                for k in range(n_script):
+                    acts[k] = random_acts[k] if noise[k] else scripted_action(cfg.task, infos[k], cfg.env.lane_width)
+                if pstate is not None:
+                    pstate = (*pstate[:2], F.one_hot(torch.as_tensor(acts, device=agent.device), N_ACTIONS).float())
+            before = st["step"]
+            for k, env in enumerate(envs[:tr.env_steps - st["step"]]):  # the last round may step fewer envs
+                o, r, term, trunc, info = env.step(int(acts[k]))
+                st["step"] += 1
+                ep_ret[k] += r
+                replay.add_step(o, info, int(acts[k]), r, terminal=term, stream=k)
+                obs[k], infos[k] = o, info
+                if term or trunc:
+                    st["episodes"] += 1
+                    if k >= n_script:  # the agent's own episodes only
+                        recent = (recent + [(ep_ret[k], float(info["success"]))])[-20:]
+                    obs[k] = None
+            st["credit"] += max(0, st["step"] - max(before, tr.prefill)) * tr.train_ratio / per_update
+            while st["credit"] >= 1.0:
+                seq, starts, weights = replay.sample(base_batch, tr.seq_len, tr.terminal_frac, tr.reward_frac,
+                                                     tr.unbias_heads)
+                if mc.her:
+                    seq, used, free = her_batch(seq, cfg.her.k, cfg.her.horizon or None, her_rng, cfg.env,
+                                                cfg.her.min_goal_dist, cfg.her.mask_after_success)
+                    weights = np.repeat(weights, k_plus_1)
+                events = batch_events(seq)
+                lr = actor_lr(tr, st["step"])
+                for g in agent.opt_actor.param_groups:
+                    g["lr"] = lr
+                logs, seq_loss = agent.update(seq, weights if tr.prioritized else None,
+                                              where=f"update {st['updates'] + 1} of {ckpt_path.parent}")
+                logs.update(events)
+                logs["ac/lr"] = lr
+                if mc.her:
+                    logs["her/used"] = used  # copies not masked out by her.min_goal_dist
+                    logs["her/free"] = free  # of those, relabelled successes a car standing still would also get
+                replay.update_priorities(starts, seq_loss[::k_plus_1])
+                st["credit"] -= 1.0
+                st["updates"] += 1
+                for k, v in logs.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                n_sums += 1
+                if st["updates"] % tr.ckpt_every == 0 or time.time() - last_ckpt[0] > 60 * tr.ckpt_minutes:
+                    st["wall"] = wall0 + time.time() - t_start
+                    checkpoint()
+            if crossed(tr.log_every, before):
+                st["wall"] = wall0 + time.time() - t_start
+                row = {"step": st["step"], "updates": st["updates"], "episodes": st["episodes"],
+                       "wall_s": round(st["wall"], 1),
+                       **{k: v / max(n_sums, 1) for k, v in sums.items()}}
+                if recent:
+                    row["train/return"] = float(np.mean([x[0] for x in recent]))
+                    row["train/success"] = 100.0 * float(np.mean([x[1] for x in recent]))
+                log(row)
+                sums, n_sums = {}, 0
+            if crossed(tr.eval_every, before):
+                ev = aggregate(policy_episodes(agent, cfg, "train", tr.eval_episodes, seed=10_000 + st["step"],
+                                               greedy=False))
+                log({"step": st["step"], "updates": st["updates"], "wall_s": round(wall0 + time.time() - t_start, 1),
+                     **{f"eval/{k}": v for k, v in ev.items()}})
+                if tr.keep_best and (st.get("best_return") is None or ev["return"] > st["best_return"]):
+                    st["best_return"], st["best_step"] = ev["return"], st["step"]
+                    # best.pt first, then checkpoint.pt records it: a kill between the two redoes this evaluation
+                    save_checkpoint(rd / "best.pt", {"format": CKPT_FORMAT, "config": cfg_yaml, "state": dict(st),
+                                                     "latent": latent_shapes(cfg), "agent": agent.state_dict()})
+                    st["wall"] = wall0 + time.time() - t_start
+                    checkpoint()
+                prog.start_phase(prog.phase, st["step"], st["updates"])  # the eval's time is not the phase's rate
+            if asked or time.time() - last_ckpt[0] > 60 * tr.ckpt_minutes:  # also during prefill and between updates
                 st["wall"] = wall0 + time.time() - t_start
                 checkpoint()
-        if crossed(tr.log_every, before):
-            st["wall"] = wall0 + time.time() - t_start
-            row = {"step": st["step"], "updates": st["updates"], "episodes": st["episodes"], "wall_s": round(st["wall"], 1),
-                   **{k: v / max(n_sums, 1) for k, v in sums.items()}}
-            if recent:
-                row["train/return"] = float(np.mean([x[0] for x in recent]))
-                row["train/success"] = 100.0 * float(np.mean([x[1] for x in recent]))
-            log(row)
-            sums, n_sums = {}, 0
-        if crossed(tr.eval_every, before):
-            ev = aggregate(policy_episodes(agent, cfg, "train", tr.eval_episodes, seed=10_000 + st["step"], greedy=False))
-            log({"step": st["step"], "updates": st["updates"], "wall_s": round(wall0 + time.time() - t_start, 1),
-                 **{f"eval/{k}": v for k, v in ev.items()}})
-            if tr.keep_best and (st.get("best_return") is None or ev["return"] > st["best_return"]):
-                st["best_return"], st["best_step"] = ev["return"], st["step"]
-                # best.pt first, then checkpoint.pt records it: a kill between the two redoes this evaluation
-                save_checkpoint(rd / "best.pt", {"format": CKPT_FORMAT, "config": cfg_yaml, "state": dict(st),
-                                                 "latent": latent_shapes(cfg), "agent": agent.state_dict()})
-                st["wall"] = wall0 + time.time() - t_start
-                checkpoint()
-            prog.start_phase(prog.phase, st["step"], st["updates"])  # the eval's time is not the phase's rate
-        if time.time() - last_ckpt[0] > 60 * tr.ckpt_minutes:  # also during prefill and between updates
-            st["wall"] = wall0 + time.time() - t_start
-            checkpoint()
-        last = f"ret {recent[-1][0]:.0f} | succ(20) {100 * np.mean([x[1] for x in recent]):.0f}%" if recent else "no episode yet"
-        prog.show(st["step"], st["updates"], u0, ("prefill | " if st["step"] < tr.prefill else "") + last)
+            if asked:  # a SIGINT / SIGTERM came during this round: its work is in the checkpoint just written
+                prog.close()
+                print(f"{label}: stopped by {asked[0]} at env step {st['step']}, update {st['updates']}; "
+                      f"checkpoint written to {ckpt_path}")
+                raise KeyboardInterrupt
+            last = (f"ret {recent[-1][0]:.0f} | succ(20) {100 * np.mean([x[1] for x in recent]):.0f}%" if recent
+                    else "no episode yet")
+            prog.show(st["step"], st["updates"], u0, ("prefill | " if st["step"] < tr.prefill else "") + last)
     prog.show(st["step"], st["updates"], u0, "done", force=True)
     prog.close()
     st["wall"], st["finished"] = wall0 + time.time() - t_start, True

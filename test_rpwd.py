@@ -1279,6 +1279,42 @@ def test_resume_after_kill(tmp_path):
     assert 99999 not in steps and steps == sorted(steps) and steps[-1] == 400
 
 
+def test_sigterm_and_ctrl_c_stop_training_after_a_checkpoint(tmp_path):
+    """A scheduler's SIGTERM or a Ctrl-C (SIGINT) during training: the round under way finishes, a checkpoint is
+    written, exit 130 with one line on stderr; the same command resumes from that step. No update-count or
+    clock checkpoint could have come first here, so the checkpoint is the stop's."""
+    import signal
+    import time
+    args = [sys.executable, str(ROOT / "rpwd.py"), "--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path),
+            "--set", "train.env_steps=100000", "train.ckpt_every=1000000", "train.ckpt_minutes=1000"]
+    rd = tmp_path / "lane" / "dense" / "seed0"
+    steps = [0]
+
+    def updating_past(step):  # a metrics row past the prefill and past `step` (the resume's)
+        try:
+            return any(r["updates"] > 0 and r["step"] > step for r in rpwd.metrics_rows(rd, "updates"))
+        except (OSError, ValueError, rpwd.RpwdError):  # not written yet, or a row read while it is being appended
+            return False
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        deadline = time.time() + 180
+        while time.time() < deadline and not updating_past(steps[-1]):
+            time.sleep(0.2)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=120)
+        state = torch.load(rd / "checkpoint.pt", map_location="cpu", weights_only=True)["state"]
+        assert proc.returncode == 130 and "Traceback" not in err, err[-2000:]
+        assert err.strip().splitlines()[-1].startswith("rpwd: interrupted; the last checkpoint is kept")
+        assert f"stopped by {sig.name} at env step {state['step']}, update {state['updates']}" in out
+        assert state["step"] > steps[-1] and state["updates"] > 0 and not state["finished"]
+        if steps[-1]:
+            assert f"resuming from {rd / 'checkpoint.pt'} at env step {steps[-1]}," in out
+        steps.append(state["step"])
+    r = subprocess.run(args + [f"train.env_steps={steps[-1] + 40}"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0 and f"at env step {steps[-1]}," in r.stdout, r.stderr[-2000:]
+
+
 def test_compare_finds_a_reproduced_run_and_the_first_value_that_differs(smoke_teacher, tmp_path):
     """--stage compare: a record of a run (its files less the checkpoint, as results/runs/ keeps them) is the same
     run, the wall clock aside. One loss off in its last bit, one evaluation episode, a changed knob or a missing row
