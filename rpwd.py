@@ -532,11 +532,12 @@ def check_bounds(cfg) -> None:
         raise RpwdError(f"env.bev_size must be a power of two >= 8 (the encoder halves it down to 4 x 4), got {size}")
 
 
-def batch_plan(cfg) -> tuple[int, int]:
-    """(sequences drawn from replay, copies of each) per update: HER's k relabelled copies count toward
-    train.batch_size, so an update costs the same compute with or without it."""
+def batch_plan(cfg) -> tuple[int, int, int]:
+    """(sequences drawn from replay, copies of each, replayed steps) per update: HER's k relabelled copies count
+    toward train.batch_size, so an update costs the same compute with or without it; train_ratio counts the steps."""
     k_plus_1 = cfg.her.k + 1 if cfg.method_cfg.her else 1
-    return max(1, cfg.train.batch_size // k_plus_1), k_plus_1
+    base_batch = max(1, cfg.train.batch_size // k_plus_1)
+    return base_batch, k_plus_1, base_batch * k_plus_1 * cfg.train.seq_len
 
 
 def check_config(cfg) -> None:
@@ -560,8 +561,8 @@ def check_config(cfg) -> None:
     if min(tr.terminal_frac, tr.reward_frac) < 0 or tr.terminal_frac + tr.reward_frac > 1:
         raise RpwdError(f"train.terminal_frac and train.reward_frac are shares of one batch: each >= 0, their sum "
                         f"<= 1, got {tr.terminal_frac} and {tr.reward_frac}")
-    base_batch, k_plus_1 = batch_plan(cfg)
-    updates = max(0, tr.env_steps - tr.prefill) * tr.train_ratio / (base_batch * k_plus_1 * tr.seq_len)
+    base_batch, k_plus_1, per_update = batch_plan(cfg)
+    updates = max(0, tr.env_steps - tr.prefill) * tr.train_ratio / per_update
     if updates < 1:  # it would finish "trained" on the prefill's random actions alone
         raise RpwdError(f"the run would make no update: (train.env_steps {tr.env_steps} - train.prefill {tr.prefill}) x "
                         f"train.train_ratio {tr.train_ratio:g} / ({base_batch * k_plus_1} sequences a batch x "
@@ -571,9 +572,9 @@ def check_config(cfg) -> None:
     if tr.replay_capacity // tr.envs < tr.seq_len:
         raise RpwdError(f"train.replay_capacity {tr.replay_capacity} is {tr.replay_capacity // tr.envs} steps per env "
                         f"over train.envs {tr.envs}, fewer than one sequence of train.seq_len {tr.seq_len}")
-    # train()'s credit reaches 1 in round r = ceil((prefill + per-update steps / ratio) / envs), when each ring holds
+    # train()'s credit reaches 1 in round r = ceil((prefill + per_update / ratio) / envs), when each ring holds
     # its reset frame and r steps (more only where an episode ended that soon)
-    rounds = math.ceil((tr.prefill + base_batch * k_plus_1 * tr.seq_len / tr.train_ratio) / tr.envs)
+    rounds = math.ceil((tr.prefill + per_update / tr.train_ratio) / tr.envs)
     if rounds + 1 < tr.seq_len:
         raise RpwdError(f"the first update would come after {rounds} steps of each env, before its replay holds one "
                         f"sequence of train.seq_len {tr.seq_len}: raise train.prefill to at least "
@@ -2782,8 +2783,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         with open(rd / "metrics.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
 
-    base_batch, k_plus_1 = batch_plan(cfg)
-    per_update = base_batch * k_plus_1 * tr.seq_len
+    base_batch, k_plus_1, per_update = batch_plan(cfg)
     prog = Progress(label, tr.env_steps, st["step"], tr.prefill)
     u0, t_start, wall0 = st["updates"], time.time(), st["wall"]
     sums: dict[str, float] = {}

@@ -1279,6 +1279,14 @@ def test_resume_after_kill(tmp_path):
     assert 99999 not in steps and steps == sorted(steps) and steps[-1] == 400
 
 
+def _updating_past(rd: Path, step: int = 0) -> bool:
+    """Whether a training run logs a metrics row past the prefill and past env step `step` (a resume's)."""
+    try:
+        return any(r["updates"] > 0 and r["step"] > step for r in rpwd.metrics_rows(rd, "updates"))
+    except (OSError, ValueError):  # not written yet, or a row read while it is being appended (RpwdError too)
+        return False
+
+
 def test_sigterm_and_ctrl_c_stop_training_after_a_checkpoint(tmp_path):
     """A scheduler's SIGTERM or a Ctrl-C (SIGINT) during training: the round under way finishes, a checkpoint is
     written, exit 130 with one line on stderr; the same command resumes from that step. No update-count or
@@ -1289,17 +1297,10 @@ def test_sigterm_and_ctrl_c_stop_training_after_a_checkpoint(tmp_path):
             "--set", "train.env_steps=100000", "train.ckpt_every=1000000", "train.ckpt_minutes=1000"]
     rd = tmp_path / "lane" / "dense" / "seed0"
     steps = [0]
-
-    def updating_past(step):  # a metrics row past the prefill and past `step` (the resume's)
-        try:
-            return any(r["updates"] > 0 and r["step"] > step for r in rpwd.metrics_rows(rd, "updates"))
-        except (OSError, ValueError, rpwd.RpwdError):  # not written yet, or a row read while it is being appended
-            return False
-
     for sig in (signal.SIGTERM, signal.SIGINT):
         proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         deadline = time.time() + 180
-        while time.time() < deadline and not updating_past(steps[-1]):
+        while time.time() < deadline and not _updating_past(rd, steps[-1]):
             time.sleep(0.2)
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=120)
@@ -1825,14 +1826,8 @@ def test_stopping_the_matrix_stops_its_cells(tmp_path):
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     logs = [out / "lane" / "dense" / f"seed{s}" / "log.txt" for s in (0, 1)]
     metrics = [log.with_name("metrics.jsonl") for log in logs]
-
-    def updating(m):  # a metrics row past the prefill: the cell has made updates
-        try:
-            return any(r["updates"] > 0 for r in rpwd.metrics_rows(m.parent, "updates"))
-        except (OSError, ValueError):  # not written yet, or a row read while it is being appended
-            return False
     deadline = time.time() + 180
-    while time.time() < deadline and not all(updating(m) for m in metrics):
+    while time.time() < deadline and not all(_updating_past(m.parent) for m in metrics):
         time.sleep(0.5)
     cells = [p for p in _pids_naming(str(out)) if p != parent.pid]
     assert len(cells) == 2  # both teachers are training
