@@ -88,6 +88,14 @@ def check_at_least(name: str, value, lo=1) -> None:
         raise RpwdError(f"{name} must be >= {lo}, got {value}")
 
 
+def as_names(value) -> tuple:
+    """A Python caller's tasks=, methods= or seeds= as a tuple: one name or seed alone ("lane", 3) is that one,
+    as on the CLI (`--tasks lane`, `--seeds 3`), not the characters of the name; None stays None."""
+    if value is None or isinstance(value, tuple):
+        return value
+    return (value,) if isinstance(value, (str, int)) else tuple(value)
+
+
 def read_json(path: Path) -> Any:
     """A JSON file the kit wrote (eval.json, argv.json, summary.json); one cut short or edited into bad JSON fails
     with its path, not a traceback."""
@@ -2702,6 +2710,9 @@ def read_jsonl(path: Path, cut_tail: bool = False) -> list[tuple[str, dict]]:
 
 def train(cfg: Config, argv: list[str] | None = None) -> Path:
     """Train cfg.method on cfg.task; resumes from the run directory's checkpoint. Returns the run dir."""
+    if not isinstance(cfg, Config):
+        raise RpwdError(f"train() takes a Config, e.g. rpwd.load_config('smoke', 'lane', 'dense'), "
+                        f"not {type(cfg).__name__} {cfg!r:.60}")
     check_config(cfg)
     tr, mc = cfg.train, cfg.method_cfg
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
@@ -3537,6 +3548,7 @@ def matrix_plan(seeds=(0, 1, 2), tasks=TASKS, methods=None) -> list[tuple[str, s
     """(task, method, seed) cells in run order: every teacher first, then the students seed by seed, so a
     stopped matrix leaves whole seeds of every method (ablations on lane); `methods` keeps only those (a
     student's teacher always stays in the plan)."""
+    seeds, tasks, methods = as_names(seeds), as_names(tasks), as_names(methods)
     plan = [(task, "dense", s) for task in tasks for s in seeds]
     plan += [(task, m, s) for task in tasks for s in seeds
              for m in MATRIX_METHODS + (ABLATIONS if task == "lane" else ())]
@@ -3572,6 +3584,7 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
     done. Each cell that ran (trained, evaluated or was stopped) logs its start and end to
     <out>/matrix_log.jsonl. Stopping the matrix stops its cells."""
     check_at_least("matrix jobs", jobs)
+    seeds, tasks, methods = as_names(seeds), as_names(tasks), as_names(methods)
     for task in tasks:
         check_choice("matrix task", task, TASKS)
     plan, outp = matrix_plan(seeds, tasks, methods), resolve(out)
@@ -3683,6 +3696,7 @@ def explore(tasks=TASKS, episodes: int = 300, seed: int = 0, **overrides) -> dic
     student can learn at all. Per task and split: success %, distance driven, episode length, terminations.
     With overtake, also the dense reward's audit of scripted behaviours (reward_audit). overrides: EnvConfig."""
     check_at_least("explore episodes", episodes)
+    tasks = as_names(tasks)
     out = {"policy": "uniform over the 10 actions (the prefill policy is the same)", "episodes": episodes,
            "seed": seed, "env_overrides": overrides, "tasks": {}}
     for task in tasks:
@@ -3896,6 +3910,10 @@ def bench_agent(preset: str = "cpu") -> list[dict]:
 def bench_collect(preset: str = "cpu", n_envs=(1, 8, 16), rounds: int = 60) -> list[dict]:
     """Collection cost per env step: N lane envs stepped in one process with one batched policy forward
     (Agent.act) per round, at the preset's network sizes; median of 3 repeats."""
+    n_envs = as_names(n_envs)
+    for n in n_envs:
+        check_at_least("bench collect envs", n)
+    check_at_least("bench collect rounds", rounds)
     cfg = load_config(preset, "lane", "dense")
     torch.set_num_threads(cfg.train.threads)
     torch.manual_seed(0)

@@ -1795,6 +1795,21 @@ def test_matrix_refuses_a_bad_plan_before_any_cell(tmp_path):
     assert list(tmp_path.iterdir()) == []  # refused before any directory
 
 
+def test_api_takes_one_task_method_or_seed_alone_and_refuses_what_it_cannot_run(tmp_path):
+    # a name alone is that one, as on the CLI: "lane" used to run as the tasks 'l', 'a', 'n', 'e' (refused as
+    # "unknown task 'l'") and seeds=3 was a TypeError
+    assert rpwd.matrix_plan(seeds=3, tasks="lane", methods="sparse") == [("lane", "dense", 3), ("lane", "sparse", 3)]
+    assert rpwd.matrix_plan(3, "lane", "sparse") == rpwd.matrix_plan([3], ["lane"], ["sparse"])
+    with pytest.raises(rpwd.RpwdError, match="matrix method sparse_init has no cell on task.s. overtake"):
+        rpwd.matrix("smoke", tasks="overtake", methods="sparse_init", out=str(tmp_path / "runs"))
+    assert list(rpwd.explore("overtake", episodes=1)["tasks"]) == ["overtake"]
+    with pytest.raises(rpwd.RpwdError, match="train.. takes a Config, e.g. rpwd.load_config.*not str 'cfg'"):
+        rpwd.train("cfg")  # was an AttributeError
+    with pytest.raises(rpwd.RpwdError, match="bench collect envs must be >= 1, got 0"):
+        rpwd.bench_collect("smoke", n_envs=(0,))  # was an IndexError after the agent was built
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_matrix_cli_writes_its_report_where_results_says(tmp_path, monkeypatch):
     seen = {}
     monkeypatch.setattr(rpwd, "matrix", lambda *a, **k: seen.update(k))
