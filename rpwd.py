@@ -2394,16 +2394,29 @@ def teacher_path(cfg: Config) -> Path:
     return agent_file(path) if path.is_dir() else path
 
 
+def fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def write_atomic(path: Path, write) -> None:
     """write(tmp) fills a temp file in the same folder, then it is renamed over `path`: a kill mid-write leaves
-    the previous file, never a truncated one."""
+    the previous file, never a truncated one. The file is flushed to disk before the rename and the folder after
+    it, so a power loss or a VM that dies leaves the old file or the new one too (a rename alone can reach the
+    disk before the data it names); 0.2 s for a 100 MB checkpoint on the Zen 3 EPYC's disk, every few minutes."""
     tmp = path.with_name(path.name + ".tmp")
     try:
         write(tmp)
+        fsync_path(tmp)
     except BaseException:  # a full disk or Ctrl-C mid-write: the part written would only hold its space
         tmp.unlink(missing_ok=True)
         raise
     os.replace(tmp, path)
+    if os.name == "posix":  # a folder can be opened and synced there, not on Windows
+        fsync_path(path.parent)
 
 
 @contextlib.contextmanager

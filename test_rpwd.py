@@ -1463,6 +1463,18 @@ def test_write_text_atomic_keeps_the_previous_file_when_killed(tmp_path, monkeyp
     assert json.loads(path.read_text()) == {"new": 2} and not (tmp_path / "eval.json.tmp").exists()
 
 
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="names a file descriptor's path through /proc")
+def test_write_atomic_flushes_the_file_before_its_rename_and_the_folder_after(tmp_path, monkeypatch):
+    # what a power loss needs: the new bytes on disk before the rename can name them, then the rename itself
+    events, real_fsync, real_replace = [], os.fsync, os.replace
+    monkeypatch.setattr(rpwd.os, "fsync", lambda fd: (events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))),
+                                                     real_fsync(fd))[1])
+    monkeypatch.setattr(rpwd.os, "replace", lambda a, b: (events.append(("replace", str(a))), real_replace(a, b))[1])
+    rpwd.save_checkpoint(tmp_path / "checkpoint.pt", {"x": torch.zeros(3)})
+    tmp = str(tmp_path / "checkpoint.pt.tmp")
+    assert events == [("fsync", tmp), ("replace", tmp), ("fsync", str(tmp_path))]
+
+
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     calls = {"n": 0}
     real = rpwd.Agent.world_model_loss
