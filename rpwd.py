@@ -844,6 +844,12 @@ def overtake_routes(split: str, width: float) -> list[Route]:
     return routes
 
 
+def check_route(route, n: int, task: str, split: str) -> int:
+    if not 0 <= int(route) < n:
+        raise RpwdError(f"route {route} is not one of {task} {split}'s {n} routes (0-{n - 1})")
+    return int(route)
+
+
 def make_routes(task: str, split: str, width: float = 4.0) -> list[Route]:
     check_choice("task", task, TASKS)
     check_choice("split", split, SPLITS)
@@ -1079,8 +1085,8 @@ class DrivingEnv(gym.Env):
             seed, self._seed = self._seed, None
         super().reset(seed=seed)
         options = options or {}
-        if "route" in options:
-            self.route_index = int(options["route"]) % len(self.routes)
+        if "route" in options:  # an index past the split's routes is refused, not wrapped onto another route
+            self.route_index = check_route(options["route"], len(self.routes), self.task, self.split)
         else:
             self.route_index = int(self.np_random.integers(len(self.routes)))
         cfg, route = self.cfg, self.routes[self.route_index]
@@ -4080,7 +4086,7 @@ def parse_args(argv=None):
                    help="matrix: only these methods (their teachers always run)")
     p.add_argument("--jobs", type=int, default=1, help="matrix: cells at once, each with cpu_count // jobs threads")
     p.add_argument("--results", default="results", help="matrix, report: where the report goes (default results/ next to rpwd.py)")
-    p.add_argument("--route", type=int, default=0)
+    p.add_argument("--route", type=int, default=0, help="render, eval --video: which of the split's routes (default 0)")
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output root (default: runs/ next to rpwd.py; explore and bench: results/)")
@@ -4117,6 +4123,10 @@ def main(argv=None) -> int:
         elif args.stage == "eval":
             if not args.run:
                 raise RpwdError("--stage eval needs --run DIR (a run directory holding checkpoint.pt)")
+            video_split = "train" if args.split in (None, "both") else args.split
+            if args.video:  # a route the video cannot drive fails now, not after the evaluation
+                task = config_from_checkpoint(load_checkpoint(agent_file(args.run), mmap=True)).task
+                check_route(args.route, len(make_routes(task, video_split)), task, video_split)
             res = evaluate(args.run, split=args.split or "both", episodes=args.episodes, seed=args.seed, progress=True)
             for sp, block in res["splits"].items():
                 agg = block["aggregate"]
@@ -4131,7 +4141,7 @@ def main(argv=None) -> int:
                       + (f"; on the {agg['crash_steps']} crashes the latent's collision flag {agg['crash_flag_pred']:.3g}"
                          " (1 seen)" if "crash_steps" in agg else ""))
             if args.video:
-                print(f"wrote {write_video(args.run, split='train' if args.split in (None, 'both') else args.split)}")
+                print(f"wrote {write_video(args.run, video_split, args.route)}")
             print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")
         elif args.stage == "compare":
             if not args.run or not args.against:

@@ -347,6 +347,15 @@ def test_lane_train_routes_are_disjoint_pieces_of_one_road():
     assert test_kinds == {"multi-turn", "single-turn", "straight"}
 
 
+def test_reset_refuses_a_route_past_the_split():
+    env = rpwd.make_env("lane", "test")
+    n = len(env.routes)
+    assert env.reset(seed=0, options={"route": n - 1})[1]["route"] == n - 1
+    for bad in (n, -1):
+        with pytest.raises(rpwd.RpwdError, match=f"route {bad} is not one of lane test's {n} routes"):
+            env.reset(seed=0, options={"route": bad})
+
+
 def test_longitudinal_model():
     env = rpwd.make_env("lane", "test")
     env.reset(seed=0, options={"route": 4})  # a straight road
@@ -484,6 +493,10 @@ def test_cli_bad_input_is_one_line(args, needle):
     (["--stage", "eval", "--run", "results/runs/lane/sparse/seed0", "--episodes", "0"], "episodes must be >= 1, got 0"),
     (["--stage", "matrix", "--preset", "smoke", "--jobs", "0"], "jobs must be >= 1"),
     (["--stage", "explore", "--episodes", "0"], "explore episodes must be >= 1, got 0"),
+    # a route past the split's used to wrap onto another one (99 % 12), under a file name without the route
+    (["--stage", "render", "--route", "12"], "route 12 is not one of lane train's 12 routes (0-11)"),
+    (["--stage", "render", "--task", "overtake", "--split", "test", "--route", "-1"],
+     "route -1 is not one of overtake test's 4 routes (0-3)"),
 ])
 def test_main_refuses_counts_out_of_range(args, needle, tmp_path, capsys):
     files = {p: p.stat().st_mtime for p in (rpwd.ROOT / "results").rglob("*") if p.is_file()}
@@ -1662,6 +1675,11 @@ def test_eval_stage_and_video(smoke_teacher):
         assert block["routes"]
     assert list(rd.glob("video_*.mp4"))
     n_routes = len(rpwd.make_routes("lane", "train"))
+    # --route picks the video's route (it used to be ignored); one past the split fails before the evaluation
+    stamp = (rd / "eval.json").stat().st_mtime
+    assert rpwd.main(["--stage", "eval", "--run", str(rd), "--video", "--route", str(n_routes)]) == 2
+    assert (rd / "eval.json").stat().st_mtime == stamp and not (rd / f"video_train_{n_routes}.mp4").exists()
+    assert rpwd.write_video(rd, "test", 3) == rd / "video_test_3.mp4" and (rd / "video_test_3.mp4").stat().st_size
     # the default: every route the run's train.eval_per_route times (smoke: once, the cpu preset 5), two policies
     assert rpwd.load_config("smoke").train.eval_per_route == 1 and rpwd.load_config("cpu").train.eval_per_route == 5
     for per_route, want in ((None, 1), (2, 2)):
