@@ -2780,7 +2780,7 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
         write_text_atomic(mpath, "".join(l + "\n" for l in kept))
         # the run describes itself: config.yaml is what it now runs under (only resume-free keys can differ),
         # argv.json keeps the first command and adds each resuming one
-        (rd / "config.yaml").write_text(cfg_yaml)
+        write_text_atomic(rd / "config.yaml", cfg_yaml)
         try:
             meta = json.loads((rd / "argv.json").read_text())
         except (OSError, ValueError):  # missing or unreadable: the resuming command still gets recorded
@@ -3541,9 +3541,9 @@ def report(runs: str | Path = "runs", out: str | Path = "results") -> dict:
                         else f"no eval.json under {runs}/<task>/<method>/seed*/; run --stage eval first")
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
-    (out / "tables.md").write_text(markdown_tables(summary) + "\n" + seed_markdown(valid) + "\n" + actor_markdown(valid)
-                                   + "\n" + world_model_markdown(valid) + "\n" + void_markdown(void)
-                                   + "\n" + wall_clock_table(*train_wall_clock(runs), matrix_hours(runs)))
+    write_text_atomic(out / "tables.md", markdown_tables(summary) + "\n" + seed_markdown(valid) + "\n"
+                      + actor_markdown(valid) + "\n" + world_model_markdown(valid) + "\n" + void_markdown(void)
+                      + "\n" + wall_clock_table(*train_wall_clock(runs), matrix_hours(runs)))
     plot_report(valid, summary, out)
     plot_headline(summary, out)
     if (out / "runs").resolve() != runs:  # records: the valid runs under out/runs, the void ones under out/void
@@ -4192,13 +4192,14 @@ def main(argv=None) -> int:
             sets = parse_sets(args.set)
             if set(sets) - {"env"}:
                 raise RpwdError(f"explore takes only env.* settings, got {', '.join(sorted(set(sets) - {'env'}))}")
+            build_dataclass(EnvConfig, sets.get("env", {}), "env.")  # a bad key is named as --set spelt it
             counts = {} if args.episodes is None else {"episodes": args.episodes}  # else explore()'s own default
             res = explore((args.task,) if args.task else TASKS, seed=args.seed, **counts, **sets.get("env", {}))
             res = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(), **res}
             path = resolve(args.out or "results") / "explore.json"
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(res, indent=2))
-            (path.parent / "tasks.md").write_text(tasks_markdown(res))
+            write_text_atomic(path, json.dumps(res, indent=2))  # these overwrite committed files: a kill leaves them whole
+            write_text_atomic(path.parent / "tasks.md", tasks_markdown(res))
             print(json.dumps(res["tasks"], indent=2))
             print(f"wrote {path} and {path.parent / 'tasks.md'}")
         elif args.stage == "bench":
@@ -4209,9 +4210,9 @@ def main(argv=None) -> int:
                       "agent": bench_agent(args.preset), "matmul": bench_matmul()}
             path = resolve(args.out or "results") / "bench" / "bench.json"  # a measurement, like explore's
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(result, indent=2))
+            write_text_atomic(path, json.dumps(result, indent=2))
             md = bench_markdown(result)
-            (path.parent / "bench.md").write_text(md)
+            write_text_atomic(path.parent / "bench.md", md)
             print(md)
             print(f"wrote {path} and {path.parent / 'bench.md'}")
         sys.stdout.flush()  # a closed pipe shows here, inside the handler below, not at the interpreter's exit

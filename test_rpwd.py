@@ -493,6 +493,7 @@ def test_cli_bad_input_is_one_line(args, needle):
     (["--stage", "eval", "--run", "results/runs/lane/sparse/seed0", "--episodes", "0"], "episodes must be >= 1, got 0"),
     (["--stage", "matrix", "--preset", "smoke", "--jobs", "0"], "jobs must be >= 1"),
     (["--stage", "explore", "--episodes", "0"], "explore episodes must be >= 1, got 0"),
+    (["--stage", "explore", "--set", "env.nope=1"], "unknown config key 'env.nope'"),  # was 'nope', unlike --set
     # a route past the split's used to wrap onto another one (99 % 12), under a file name without the route
     (["--stage", "render", "--route", "12"], "route 12 is not one of lane train's 12 routes (0-11)"),
     (["--stage", "render", "--task", "overtake", "--split", "test", "--route", "-1"],
