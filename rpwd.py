@@ -504,7 +504,7 @@ def _within(lo, hi):
 # Reward constants are left free: their sign is the user's choice
 CONFIG_BOUNDS = {
     "seed": _at_least(0),  # numpy's generators take no negative seed
-    "env.max_steps": _at_least(1), "env.substeps": _at_least(1), "env.control_hz": _above(0),
+    "env.bev_size": _at_least(1), "env.max_steps": _at_least(1), "env.substeps": _at_least(1), "env.control_hz": _above(0),
     "env.bev_metres": _above(0), "env.ot_bev_metres": _above(0),
     "env.bev_behind": _within(0, 1), "env.ot_bev_behind": _within(0, 1),
     **{f"model.{k}": _at_least(1) for k in ("cnn_depth", "vec_units", "deter", "stoch", "classes", "hidden", "units")},
@@ -529,12 +529,16 @@ CONFIG_BOUNDS = {
 }
 
 
+def check_bound(key: str, value) -> None:
+    text, ok = CONFIG_BOUNDS[key]
+    if not ok(value):
+        raise RpwdError(f"{key} must be {text}, got {value}")
+
+
 def check_bounds(cfg) -> None:
     """Each CONFIG_BOUNDS knob in its range, and a view the encoder can halve down to 4 x 4."""
-    for key, (text, ok) in CONFIG_BOUNDS.items():
-        value = functools.reduce(getattr, key.split("."), cfg)
-        if not ok(value):
-            raise RpwdError(f"{key} must be {text}, got {value}")
+    for key in CONFIG_BOUNDS:
+        check_bound(key, functools.reduce(getattr, key.split("."), cfg))
     size = cfg.env.bev_size
     if size < 8 or size & (size - 1):  # _conv_stack halves it to 4 x 4: a power of two from 8
         raise RpwdError(f"env.bev_size must be a power of two >= 8 (the encoder halves it down to 4 x 4), got {size}")
@@ -1055,6 +1059,8 @@ class DrivingEnv(gym.Env):
         self.task, self.split, self.reward_kind = task, split, reward
         self.cfg = build_dataclass(EnvConfig, overrides) if overrides else EnvConfig()
         cfg = self.cfg
+        for key in (k for k in CONFIG_BOUNDS if k.startswith("env.")):  # make_env(bev_size=0) is not a ZeroDivisionError
+            check_bound(key, getattr(cfg, key[len("env."):]))
         self.render_mode = render_mode
         self.routes = make_routes(task, split, cfg.lane_width)
         # each task's view (side in metres, fraction behind the ego), chosen once here
@@ -2988,6 +2994,7 @@ def evaluate(run_dir: str | Path, split: str = "both", episodes: int | None = No
     for name, n in (("episodes", episodes), ("per_route", per_route)):
         if n is not None:
             check_at_least(f"evaluation {name}", n)
+    check_at_least("evaluation seed", seed, 0)
     rd = resolve(run_dir)
     agent, cfg, ck = load_agent(rd)
     kept = agent_file(rd)  # the file load_agent read; the run's own progress is checkpoint.pt's
@@ -3084,7 +3091,10 @@ def open_loop(agent: Agent, episode: dict, context: int = 5, horizon: int = 15) 
 
 def metrics_rows(run_dir: str | Path, key: str | None = None) -> list[dict]:
     """A run's metrics.jsonl rows, or only those that log `key` (e.g. "eval/success", "train/success")."""
-    rows = [r for _, r in read_jsonl(resolve(run_dir) / "metrics.jsonl")]
+    path = resolve(run_dir) / "metrics.jsonl"
+    if not path.exists():
+        raise RpwdError(f"{resolve(run_dir)} is not a run directory (no metrics.jsonl)")
+    rows = [r for _, r in read_jsonl(path)]
     return rows if key is None else [r for r in rows if key in r]
 
 
@@ -3111,6 +3121,8 @@ def compare_runs(run: str | Path, against: str | Path, rtol: float = 0.0) -> dic
     `rtol` of each other (relative) count as equal; either way the largest relative difference and the keys that
     differ come back, so last-bit rounding (the env's float64 sums on another CPU, say) reads apart from a run
     that went another way."""
+    if not rtol >= 0:  # (so a NaN fails too)
+        raise RpwdError(f"--rtol must be a relative difference >= 0, got {rtol}")
     a, b = _run_record(resolve(run)), _run_record(resolve(against))
     # knobs that touch no value compared: where files go, when checkpoints are written, and the guest's speed
     # reading (its own RNG stream, into argv.json only)
@@ -4044,6 +4056,8 @@ def run_notebook(path: str | Path = ROOT / "tutorial.ipynb", timeout: int = 7200
 def render_strip(task: str, split: str, route: int = 0, n_frames: int = 8, seed: int = 0, scale: int = 2,
                  **overrides) -> np.ndarray:
     """A scripted episode's BEV frames, evenly spaced, side by side: (H*scale, n*(W*scale+2), 3) RGB."""
+    check_at_least("render frames", n_frames)
+    check_at_least("render scale", scale)
     env = make_env(task, split, "dense", **overrides)
     ep = run_episode(env, lambda o, i: scripted_action(task, i, env.cfg.lane_width), route=route, seed=seed, frames=True)
     idx = np.linspace(0, len(ep["frames"]) - 1, n_frames).round().astype(int)
@@ -4146,8 +4160,6 @@ def main(argv=None) -> int:
         elif args.stage == "compare":
             if not args.run or not args.against:
                 raise RpwdError("--stage compare needs --run DIR and --against DIR (e.g. results/runs/lane/sparse/seed0)")
-            if not args.rtol >= 0:
-                raise RpwdError(f"--rtol must be a relative difference >= 0, got {args.rtol}")
             res = compare_runs(args.run, args.against, args.rtol)
             what = f"{res['values']} values of {res['rows'][0]} metrics rows" + (" and eval.json" if res["eval"] else "")
             largest = (f"; largest relative difference {res['max_rel']:.2g} ({res['max_rel_at']})"

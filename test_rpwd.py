@@ -1838,6 +1838,17 @@ def test_api_takes_one_task_method_or_seed_alone_and_refuses_what_it_cannot_run(
         rpwd.train("cfg")  # was an AttributeError
     with pytest.raises(rpwd.RpwdError, match="bench collect envs must be >= 1, got 0"):
         rpwd.bench_collect("smoke", n_envs=(0,))  # was an IndexError after the agent was built
+    # what the CLI checked and the API did not: each was a traceback from deep inside (a ZeroDivisionError, an
+    # IndexError, gymnasium's seed error, a FileNotFoundError) or, for rtol, a comparison that read nothing as equal
+    for call, needle in ((lambda: rpwd.make_env("lane", bev_size=0), "env.bev_size must be >= 1, got 0"),
+                         (lambda: rpwd.make_env("overtake", control_hz=0), "env.control_hz must be > 0, got 0"),
+                         (lambda: rpwd.render_strip("lane", "train", n_frames=0), "render frames must be >= 1, got 0"),
+                         (lambda: rpwd.evaluate(tmp_path, seed=-1), "evaluation seed must be >= 0, got -1"),
+                         (lambda: rpwd.compare_runs(tmp_path, tmp_path, rtol=-1), "rtol must be a relative difference"),
+                         (lambda: rpwd.plot_run(tmp_path / "nope"), "nope is not a run directory .no metrics.jsonl."),
+                         (lambda: rpwd.metrics_rows(tmp_path / "nope"), "nope is not a run directory")):
+        with pytest.raises(rpwd.RpwdError, match=needle):
+            call()
     assert list(tmp_path.iterdir()) == []
 
 
