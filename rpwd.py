@@ -2758,13 +2758,19 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
     ck = load_checkpoint(ckpt_path) if ckpt_path.exists() else None
     if ck is not None:
-        diff = config_diff(flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg)),
-                           RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | unread_method_keys(mc))
+        old_cfg, new_cfg = flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg))
+        diff = config_diff(old_cfg, new_cfg, RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | unread_method_keys(mc))
         if diff:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
                             f"use another --out or remove the run directory")
         if ck["state"]["finished"] and ck["state"]["step"] >= tr.env_steps:
-            print(f"{label}: already finished at {ck['state']['step']} env steps; nothing to do ({rd})")
+            # what a finished run would take on resume but never reads again: said, not dropped in silence
+            unread = [k for k in config_diff(old_cfg, new_cfg, set()) if k in RESUME_FREE_KEYS
+                      and k.startswith(("train.eval", "train.log", "train.ckpt"))]
+            print(f"{label}: already finished at {ck['state']['step']} env steps; nothing to do ({rd})"
+                  + (f"; a finished run does not read {', '.join(unread)} again"
+                     + (" (--stage eval --run DIR --episodes N evaluates again)" if any("eval" in k for k in unread) else "")
+                     if unread else ""))
             return rd
     command = {"argv": argv if argv is not None else sys.argv, "machine": machine_info(), "code": code_version(),
                "precision": precision_info(tr.bf16, cfg.device),  # argv.json's record of this command

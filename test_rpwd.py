@@ -1416,6 +1416,10 @@ def test_resume_ignores_a_knob_added_later_at_its_default(smoke_teacher, tmp_pat
     assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
     r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path), "--set", "her.min_goal_dist=2.0")
     assert r.returncode == 2 and "her.min_goal_dist" in r.stderr
+    # a knob that acts only while training is said to change nothing on a finished run, not dropped in silence
+    r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path), "--set", "train.eval_per_route=2")
+    assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
+    assert "a finished run does not read train.eval_per_route again (--stage eval --run DIR --episodes N" in r.stdout
 
 
 def test_resume_refuses_a_distilled_run_of_the_former_deter_sum(smoke_teacher, tmp_path):
