@@ -93,7 +93,7 @@ def as_names(value) -> tuple:
     as on the CLI (`--tasks lane`, `--seeds 3`), not the characters of the name; None stays None."""
     if value is None or isinstance(value, tuple):
         return value
-    return (value,) if isinstance(value, (str, int)) else tuple(value)
+    return (value,) if isinstance(value, (str, int, np.integer)) else tuple(value)
 
 
 def read_json(path: Path) -> Any:
@@ -849,7 +849,7 @@ def overtake_routes(split: str, width: float) -> list[Route]:
 
 
 def check_route(route, n: int, task: str, split: str) -> int:
-    if not 0 <= int(route) < n:
+    if not isinstance(route, (int, np.integer)) or not 0 <= route < n:
         raise RpwdError(f"route {route} is not one of {task} {split}'s {n} routes (0-{n - 1})")
     return int(route)
 

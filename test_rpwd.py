@@ -351,7 +351,7 @@ def test_reset_refuses_a_route_past_the_split():
     env = rpwd.make_env("lane", "test")
     n = len(env.routes)
     assert env.reset(seed=0, options={"route": n - 1})[1]["route"] == n - 1
-    for bad in (n, -1):
+    for bad in (n, -1, "1", 1.0):
         with pytest.raises(rpwd.RpwdError, match=f"route {bad} is not one of lane test's {n} routes"):
             env.reset(seed=0, options={"route": bad})
 
@@ -1835,6 +1835,7 @@ def test_api_takes_one_task_method_or_seed_alone_and_refuses_what_it_cannot_run(
     # "unknown task 'l'") and seeds=3 was a TypeError
     assert rpwd.matrix_plan(seeds=3, tasks="lane", methods="sparse") == [("lane", "dense", 3), ("lane", "sparse", 3)]
     assert rpwd.matrix_plan(3, "lane", "sparse") == rpwd.matrix_plan([3], ["lane"], ["sparse"])
+    assert rpwd.matrix_plan(np.int64(3), "lane", "sparse") == rpwd.matrix_plan(3, "lane", "sparse")  # numpy's too
     with pytest.raises(rpwd.RpwdError, match="matrix method sparse_init has no cell on task.s. overtake"):
         rpwd.matrix("smoke", tasks="overtake", methods="sparse_init", out=str(tmp_path / "runs"))
     assert list(rpwd.explore("overtake", episodes=1)["tasks"]) == ["overtake"]
