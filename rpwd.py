@@ -2407,7 +2407,7 @@ def teacher_path(cfg: Config) -> Path:
 
 
 def fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
+    fd = os.open(path, os.O_RDONLY if path.is_dir() else os.O_RDWR)  # Windows' fsync wants a file open for writing
     try:
         os.fsync(fd)
     finally:
@@ -2764,13 +2764,14 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
                             f"use another --out or remove the run directory")
         if ck["state"]["finished"] and ck["state"]["step"] >= tr.env_steps:
-            # what a finished run would take on resume but never reads again: said, not dropped in silence
-            unread = [k for k in config_diff(old_cfg, new_cfg, set()) if k in RESUME_FREE_KEYS
-                      and k.startswith(("train.eval", "train.log", "train.ckpt"))]
-            print(f"{label}: already finished at {ck['state']['step']} env steps; nothing to do ({rd})"
-                  + (f"; a finished run does not read {', '.join(unread)} again"
-                     + (" (--stage eval --run DIR --episodes N evaluates again)" if any("eval" in k for k in unread) else "")
-                     if unread else ""))
+            # knobs read only while training (all resume-free, so the diff above let them through): said, not
+            # dropped in silence
+            unread = [k for k in config_diff(old_cfg, new_cfg, set()) if k.startswith(("train.eval", "train.log",
+                                                                                        "train.ckpt"))]
+            note = f"; a finished run does not read {', '.join(unread)} again" if unread else ""
+            if any(k.startswith("train.eval") for k in unread):
+                note += " (--stage eval --run DIR --episodes N evaluates again)"
+            print(f"{label}: already finished at {ck['state']['step']} env steps; nothing to do ({rd}){note}")
             return rd
     command = {"argv": argv if argv is not None else sys.argv, "machine": machine_info(), "code": code_version(),
                "precision": precision_info(tr.bf16, cfg.device),  # argv.json's record of this command
@@ -3097,9 +3098,10 @@ def open_loop(agent: Agent, episode: dict, context: int = 5, horizon: int = 15) 
 
 def metrics_rows(run_dir: str | Path, key: str | None = None) -> list[dict]:
     """A run's metrics.jsonl rows, or only those that log `key` (e.g. "eval/success", "train/success")."""
-    path = resolve(run_dir) / "metrics.jsonl"
+    rd = resolve(run_dir)
+    path = rd / "metrics.jsonl"
     if not path.exists():
-        raise RpwdError(f"{resolve(run_dir)} is not a run directory (no metrics.jsonl)")
+        raise RpwdError(f"{rd} is not a run directory (no metrics.jsonl)")
     rows = [r for _, r in read_jsonl(path)]
     return rows if key is None else [r for r in rows if key in r]
 
