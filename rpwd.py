@@ -552,6 +552,18 @@ def batch_plan(cfg) -> tuple[int, int, int]:
     return base_batch, k_plus_1, base_batch * k_plus_1 * cfg.train.seq_len
 
 
+def cpu_note(cfg) -> str:
+    """A line for a run whose sizes are a GPU's, asked for on a CPU: the paper preset's first progress line after
+    its prefill would come only once its first update is done, so without it a CPU run looks hung."""
+    if cfg.preset != "paper" or cfg.device.startswith("cuda"):
+        return ""
+    m, tr = cfg.model, cfg.train
+    updates = max(0, tr.env_steps - tr.prefill) * tr.train_ratio / batch_plan(cfg)[2]
+    return (f"the paper preset is sized for a GPU (deter {m.deter}, {m.layers} x {m.units} MLPs, {updates:,.0f} updates "
+            f"of {tr.batch_size} x {tr.seq_len} at {cfg.env.bev_size} px); on a CPU one update needs over 22 GB of "
+            f"memory: --device cuda, or --preset cpu here")
+
+
 def check_config(cfg) -> None:
     """Every choice, range and cross-knob rule of a Config: load_config runs it after the merge, and train() again
     for a Config made or changed in code (dataclasses.replace in a notebook)."""
@@ -2747,16 +2759,10 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     torch.set_num_threads(tr.threads)
     torch.manual_seed(cfg.seed)
     label = f"{cfg.method} {cfg.task} seed{cfg.seed}"
-    teacher = load_teacher(cfg) if mc.uses_teacher else None
-    rd.mkdir(parents=True, exist_ok=True)  # after the teacher: a refused one leaves no empty run directory
-    agent = Agent(cfg)
-    envs = [make_env(cfg.task, "train", mc.reward, **dataclasses.asdict(cfg.env)) for _ in range(tr.envs)]
-    replay = Replay(tr.replay_capacity, envs[0].observation_space["bev"].shape, cfg.seed, tr.prioritized, tr.alpha,
-                    tr.beta, streams=tr.envs)  # one ring per env, so no sequence mixes two envs
-    rng, her_rng = np.random.default_rng(cfg.seed), np.random.default_rng(cfg.seed + 7)  # actions, HER goals
-    st = {"step": 0, "updates": 0, "episodes": 0, "resets": 0, "credit": 0.0, "wall": 0.0, "finished": False}
     cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
-    ck = load_checkpoint(ckpt_path) if ckpt_path.exists() else None
+    # mapped, not read: a finished run (a matrix rerun skips every one) needs only the state, not the 100 MB of
+    # replay and weights, and is told so before a teacher, an agent or envs are built for it
+    ck = load_checkpoint(ckpt_path, mmap=True) if ckpt_path.exists() else None
     if ck is not None:
         old_cfg, new_cfg = flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg))
         diff = config_diff(old_cfg, new_cfg, RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | unread_method_keys(mc))
@@ -2773,6 +2779,18 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
                 note += " (--stage eval --run DIR --episodes N evaluates again)"
             print(f"{label}: already finished at {ck['state']['step']} env steps; nothing to do ({rd}){note}")
             return rd
+        ck = load_checkpoint(ckpt_path)  # a resume reads it all: Adam would keep the mapped tensors, not copies
+    note = cpu_note(cfg)
+    if note:
+        print(f"note: {note}", file=sys.stderr)
+    teacher = load_teacher(cfg) if mc.uses_teacher else None
+    rd.mkdir(parents=True, exist_ok=True)  # after the teacher: a refused one leaves no empty run directory
+    agent = Agent(cfg)
+    envs = [make_env(cfg.task, "train", mc.reward, **dataclasses.asdict(cfg.env)) for _ in range(tr.envs)]
+    replay = Replay(tr.replay_capacity, envs[0].observation_space["bev"].shape, cfg.seed, tr.prioritized, tr.alpha,
+                    tr.beta, streams=tr.envs)  # one ring per env, so no sequence mixes two envs
+    rng, her_rng = np.random.default_rng(cfg.seed), np.random.default_rng(cfg.seed + 7)  # actions, HER goals
+    st = {"step": 0, "updates": 0, "episodes": 0, "resets": 0, "credit": 0.0, "wall": 0.0, "finished": False}
     command = {"argv": argv if argv is not None else sys.argv, "machine": machine_info(), "code": code_version(),
                "precision": precision_info(tr.bf16, cfg.device),  # argv.json's record of this command
                # how fast this guest was as the command began (and, added at the end, as it finished)
@@ -4128,6 +4146,12 @@ def config_from_args(args, method: str) -> Config:
     return load_config(args.preset, args.task, method, merge(cli, parse_sets(args.set)))
 
 
+def out_of_memory(e: BaseException) -> bool:
+    """numpy's MemoryError, torch's CPU allocator ("can't allocate memory", a RuntimeError) or CUDA's OOM."""
+    return (isinstance(e, (MemoryError, torch.OutOfMemoryError))
+            or (isinstance(e, RuntimeError) and "can't allocate memory" in str(e)))
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.stage != "explore" and args.task is None:
@@ -4245,6 +4269,15 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("rpwd: interrupted; the last checkpoint is kept, rerun the same command to resume\n")
         return 130
+    except (MemoryError, RuntimeError) as e:
+        if not out_of_memory(e):  # any other RuntimeError is a bug, whose traceback is wanted
+            raise
+        asked = re.search(r"allocate (\d+) bytes", str(e))  # torch's CPU allocator names the bytes it asked for
+        detail = f"asked for {int(asked[1]) / 2**30:.2f} GiB more" if asked else (str(e).splitlines() or ["?"])[0][:120]
+        sys.stderr.write(f"rpwd: error: out of memory ({detail}); the run's last checkpoint, if it has one, is kept. "
+                         f"These sizes need more memory than this machine has: smaller train.batch_size, "
+                         f"train.seq_len or model.* in another --out, or a GPU\n")
+        return 2
     return 0
 
 

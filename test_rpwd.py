@@ -508,6 +508,27 @@ def test_main_refuses_counts_out_of_range(args, needle, tmp_path, capsys):
     assert {p: p.stat().st_mtime for p in (rpwd.ROOT / "results").rglob("*") if p.is_file()} == files
 
 
+@pytest.mark.parametrize("exc, needle", [
+    # torch's CPU allocator, as the paper preset's first update on a 24 GB CPU box said it (session 69)
+    (RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't allocate memory: you "
+                  "tried to allocate 1610612736 bytes. Error code 12 (Cannot allocate memory)"), "asked for 1.50 GiB more"),
+    (MemoryError("Unable to allocate 4.58 GiB for an array with shape (100000, 3, 128, 128) and data type uint8"),
+     "Unable to allocate 4.58 GiB"),
+])
+def test_out_of_memory_is_one_line(exc, needle, tmp_path, monkeypatch, capsys):
+    """Sizes the machine cannot hold end in one line that says so, not a traceback; any other RuntimeError is a
+    bug and keeps its traceback."""
+    def boom(*args, **kwargs):
+        raise exc
+    monkeypatch.setattr(rpwd, "train", boom)
+    assert rpwd.main(["--stage", "teacher", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rpwd: error: out of memory (") and len(err.strip().splitlines()) == 1 and needle in err, err
+    monkeypatch.setattr(rpwd, "train", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("shape mismatch")))
+    with pytest.raises(RuntimeError, match="shape mismatch"):
+        rpwd.main(["--stage", "teacher", "--out", str(tmp_path)])
+
+
 def test_unreadable_files_and_paths_are_one_line(smoke_teacher, tmp_path, capsys):
     """A report over an eval.json cut short, a metrics row edited into bad JSON, an --out that is a file: exit 2
     and one line naming the file, not a traceback."""
@@ -1023,6 +1044,18 @@ def test_a_preset_can_hold_a_block_for_one_task(monkeypatch):
         rpwd.load_config("cpu", "overtake")
 
 
+def test_a_gpu_sized_run_on_a_cpu_says_so():
+    """The paper preset on a CPU gets a note naming its sizes and its updates (its first progress line after the
+    prefill comes only once an update is done); on a GPU, and at the other presets, nothing."""
+    paper = rpwd.load_config("paper", "lane", "dense")
+    note = rpwd.cpu_note(paper)
+    updates = (paper.train.env_steps - paper.train.prefill) * paper.train.train_ratio / (16 * 64)
+    assert "sized for a GPU" in note and f"{updates:,.0f} updates of 16 x 64" in note and "--preset cpu" in note
+    assert f"deter {paper.model.deter}" in note
+    assert rpwd.cpu_note(rpwd.load_config("paper", "lane", "dense", overrides=["device=cuda"])) == ""
+    assert all(rpwd.cpu_note(rpwd.load_config(p, t)) == "" for p in ("smoke", "cpu") for t in rpwd.TASKS)
+
+
 def test_the_overtake_teachers_levers_stay_with_the_teacher():
     """configs.yaml: the cpu overtake teacher has the terminal-step levers, the time-to-collision term, the spread
     overtake bonus and three scripted envs; its students and the lane teacher have none of them."""
@@ -1425,7 +1458,7 @@ def test_resume_ignores_a_knob_added_later_at_its_default(smoke_teacher, tmp_pat
 def test_resume_refuses_a_distilled_run_of_the_former_deter_sum(smoke_teacher, tmp_path):
     """A sparse_d run made before distill.deter_norm existed trained on the sum form: resuming it under the default
     mean is refused with a line naming the knob, and goes on with the knob set to sum. A run that reads no
-    distillation knob (the teacher) is not refused over it."""
+    distillation knob (the teacher) is not refused over it. Once finished, the student needs no teacher."""
     teacher = smoke_teacher / "lane" / "dense" / "seed0"
     r = cli("--stage", "student", "--method", "sparse_d", "--preset", "smoke", "--out", str(tmp_path),
             "--teacher", str(teacher / "checkpoint.pt"), "--set", "train.env_steps=200")
@@ -1445,6 +1478,10 @@ def test_resume_refuses_a_distilled_run_of_the_former_deter_sum(smoke_teacher, t
     r = cli(*student, "distill.deter_norm=sum")  # one more --set pair
     assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
     r = cli("--stage", "teacher", "--preset", "smoke", "--out", str(tmp_path))
+    assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
+    # a finished student is told so before its teacher is read: it needs it no more
+    shutil.rmtree(tmp_path / "lane" / "dense")
+    r = cli(*student, "distill.deter_norm=sum")
     assert r.returncode == 0 and "already finished" in r.stdout, r.stderr[-2000:]
 
 
