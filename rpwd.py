@@ -554,14 +554,15 @@ def batch_plan(cfg) -> tuple[int, int, int]:
 
 def cpu_note(cfg) -> str:
     """A line for a run whose sizes are a GPU's, asked for on a CPU: the paper preset's first progress line after
-    its prefill would come only once its first update is done, so without it a CPU run looks hung."""
+    its prefill would come only once its first update is done, so without it a CPU run looks hung (and on a 2-core
+    24 GB box that update ran out of memory: results/measured.md, session 69)."""
     if cfg.preset != "paper" or cfg.device.startswith("cuda"):
         return ""
     m, tr = cfg.model, cfg.train
     updates = max(0, tr.env_steps - tr.prefill) * tr.train_ratio / batch_plan(cfg)[2]
     return (f"the paper preset is sized for a GPU (deter {m.deter}, {m.layers} x {m.units} MLPs, {updates:,.0f} updates "
-            f"of {tr.batch_size} x {tr.seq_len} at {cfg.env.bev_size} px); on a CPU one update needs over 22 GB of "
-            f"memory: --device cuda, or --preset cpu here")
+            f"of {tr.batch_size} x {tr.seq_len} at {cfg.env.bev_size} px); on a CPU box with 24 GB one update did "
+            f"not fit in memory: --device cuda, or --preset cpu here")
 
 
 def check_config(cfg) -> None:

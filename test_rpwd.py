@@ -1345,12 +1345,20 @@ def test_sigterm_and_ctrl_c_stop_training_after_a_checkpoint(tmp_path):
     rd = tmp_path / "lane" / "dense" / "seed0"
     steps = [0]
     for sig in (signal.SIGTERM, signal.SIGINT):
-        proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-        deadline = time.time() + 180
-        while time.time() < deadline and not _updating_past(rd, steps[-1]):
-            time.sleep(0.2)
-        proc.send_signal(sig)
-        out, err = proc.communicate(timeout=120)
+        # the child's SIGINT as a terminal's is: a suite started in the background (`cmd &` in a script) ignores
+        # SIGINT, its children inherit that, and the kit leaves an ignored signal ignored (as nohup asks)
+        proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        try:
+            deadline = time.time() + 180
+            while time.time() < deadline and not _updating_past(rd, steps[-1]):
+                time.sleep(0.2)
+            proc.send_signal(sig)
+            out, err = proc.communicate(timeout=120)
+        finally:  # a run that did not stop is not left training beside the rest of the suite
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
         state = torch.load(rd / "checkpoint.pt", map_location="cpu", weights_only=True)["state"]
         assert proc.returncode == 130 and "Traceback" not in err, err[-2000:]
         assert err.strip().splitlines()[-1].startswith("rpwd: interrupted; the last checkpoint is kept")
