@@ -514,6 +514,7 @@ def test_main_refuses_counts_out_of_range(args, needle, tmp_path, capsys):
                   "tried to allocate 1610612736 bytes. Error code 12 (Cannot allocate memory)"), "asked for 1.50 GiB more"),
     (MemoryError("Unable to allocate 4.58 GiB for an array with shape (100000, 3, 128, 128) and data type uint8"),
      "Unable to allocate 4.58 GiB"),
+    (rpwd.torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB"), "CUDA out of memory"),
 ])
 def test_out_of_memory_is_one_line(exc, needle, tmp_path, monkeypatch, capsys):
     """Sizes the machine cannot hold end in one line that says so, not a traceback; any other RuntimeError is a
@@ -524,7 +525,9 @@ def test_out_of_memory_is_one_line(exc, needle, tmp_path, monkeypatch, capsys):
     assert rpwd.main(["--stage", "teacher", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("rpwd: error: out of memory (") and len(err.strip().splitlines()) == 1 and needle in err, err
-    monkeypatch.setattr(rpwd, "train", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("shape mismatch")))
+    def bug(*args, **kwargs):
+        raise RuntimeError("shape mismatch")
+    monkeypatch.setattr(rpwd, "train", bug)
     with pytest.raises(RuntimeError, match="shape mismatch"):
         rpwd.main(["--stage", "teacher", "--out", str(tmp_path)])
 
