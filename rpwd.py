@@ -2546,6 +2546,7 @@ class Progress:
     and ETA come from the current phase only (prefill runs far faster than training), and a window restarts
     after each evaluation, so the first line after prefill already shows the training rate. Evaluation counts
     episodes instead (updates=None: no update rate)."""
+    drawn = False  # a terminal line drawn and not ended: main() ends it before an error, which would land on it
 
     def __init__(self, label: str, total: int, start: int, prefill: int = 0, unit: str = "env steps"):
         self.label, self.total, self.prefill, self.unit = label, total, prefill, unit  # unit: "env steps" or "episodes"
@@ -2577,10 +2578,18 @@ class Progress:
         line = f"{self.label} [{bar}] {step}/{self.total} {self.unit} | {rate} | {eta_s} | {extra}"
         sys.stderr.write(("\r" + line + "\033[K") if self.tty else line + "\n")
         sys.stderr.flush()
+        Progress.drawn = self.tty
 
     def close(self) -> None:
         if self.tty:
             sys.stderr.write("\n")
+        Progress.drawn = False
+
+    @staticmethod
+    def end_line() -> None:
+        if Progress.drawn:
+            sys.stderr.write("\n")
+            Progress.drawn = False
 
 
 def episode_metrics(infos: list[dict]) -> dict:
@@ -4265,14 +4274,17 @@ def main(argv=None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the final flush does not raise again
         return 141  # 128 + SIGPIPE, what a shell reports for a command whose pipe closed
     except (RpwdError, OSError) as e:  # bad input, or a file system that said no (--out on a file, a full disk)
+        Progress.end_line()
         sys.stderr.write(f"rpwd: error: {e}\n")
         return 2
     except KeyboardInterrupt:
+        Progress.end_line()
         sys.stderr.write("rpwd: interrupted; the last checkpoint is kept, rerun the same command to resume\n")
         return 130
     except (MemoryError, RuntimeError) as e:
         if not out_of_memory(e):  # any other RuntimeError is a bug, whose traceback is wanted
             raise
+        Progress.end_line()
         asked = re.search(r"allocate (\d+) bytes", str(e))  # torch's CPU allocator names the bytes it asked for
         detail = f"asked for {int(asked[1]) / 2**30:.2f} GiB more" if asked else (str(e).splitlines() or ["?"])[0][:120]
         sys.stderr.write(f"rpwd: error: out of memory ({detail}); the run's last checkpoint, if it has one, is kept. "

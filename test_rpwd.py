@@ -525,6 +525,18 @@ def test_out_of_memory_is_one_line(exc, needle, tmp_path, monkeypatch, capsys):
     assert rpwd.main(["--stage", "teacher", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("rpwd: error: out of memory (") and len(err.strip().splitlines()) == 1 and needle in err, err
+    # on a terminal the error starts a line of its own, not the end of the progress line it cut short
+    bar = rpwd.Progress("dense lane seed0", 100, 0)
+    bar.tty = True
+
+    def cut_short(*args, **kwargs):
+        bar.show(5, 1, 0, "ret 3", force=True)
+        boom()
+    monkeypatch.setattr(rpwd, "train", cut_short)
+    assert rpwd.main(["--stage", "teacher", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("\rdense lane seed0 [") and "ret 3\033[K\nrpwd: error: out of memory (" in err, repr(err)
+    assert not rpwd.Progress.drawn
     def bug(*args, **kwargs):
         raise RuntimeError("shape mismatch")
     monkeypatch.setattr(rpwd, "train", bug)
