@@ -3705,6 +3705,8 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                     code = (f"import signal, sys, rpwd\nsignal.signal(signal.SIGTERM, signal.default_int_handler)\n"
                             f"try:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
                             "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')\n"
+                            "except (MemoryError, RuntimeError) as e:\n    if not rpwd.out_of_memory(e):\n        raise\n"
+                            "    sys.exit(f'rpwd: error: {rpwd.out_of_memory(e)}')\n"
                             "except KeyboardInterrupt:\n    sys.exit('rpwd: interrupted; the last checkpoint is kept')")
                     before = files(cell)
                     with open(log, "a") as f:
@@ -4156,10 +4158,17 @@ def config_from_args(args, method: str) -> Config:
     return load_config(args.preset, args.task, method, merge(cli, parse_sets(args.set)))
 
 
-def out_of_memory(e: BaseException) -> bool:
-    """numpy's MemoryError, torch's CPU allocator ("can't allocate memory", a RuntimeError) or CUDA's OOM."""
-    return (isinstance(e, (MemoryError, torch.OutOfMemoryError))
-            or (isinstance(e, RuntimeError) and "can't allocate memory" in str(e)))
+def out_of_memory(e: BaseException) -> str:
+    """The one-line error for numpy's MemoryError, torch's CPU allocator ("can't allocate memory", a RuntimeError)
+    or CUDA's OOM; "" for any other error. main() and a matrix cell's process both print it."""
+    if not (isinstance(e, (MemoryError, torch.OutOfMemoryError))
+            or (isinstance(e, RuntimeError) and "can't allocate memory" in str(e))):
+        return ""
+    asked = re.search(r"allocate (\d+) bytes", str(e))  # torch's CPU allocator names the bytes it asked for
+    detail = f"asked for {int(asked[1]) / 2**30:.2f} GiB more" if asked else (str(e).splitlines() or ["?"])[0][:120]
+    return (f"out of memory ({detail}); the run's last checkpoint, if it has one, is kept. These sizes need more "
+            f"memory than this machine has: smaller train.batch_size, train.seq_len, train.replay_capacity or "
+            f"model.* in another --out, or a GPU")
 
 
 def main(argv=None) -> int:
@@ -4282,14 +4291,11 @@ def main(argv=None) -> int:
         sys.stderr.write("rpwd: interrupted; the last checkpoint is kept, rerun the same command to resume\n")
         return 130
     except (MemoryError, RuntimeError) as e:
-        if not out_of_memory(e):  # any other RuntimeError is a bug, whose traceback is wanted
+        oom = out_of_memory(e)
+        if not oom:  # any other RuntimeError is a bug, whose traceback is wanted
             raise
         Progress.end_line()
-        asked = re.search(r"allocate (\d+) bytes", str(e))  # torch's CPU allocator names the bytes it asked for
-        detail = f"asked for {int(asked[1]) / 2**30:.2f} GiB more" if asked else (str(e).splitlines() or ["?"])[0][:120]
-        sys.stderr.write(f"rpwd: error: out of memory ({detail}); the run's last checkpoint, if it has one, is kept. "
-                         f"These sizes need more memory than this machine has: smaller train.batch_size, "
-                         f"train.seq_len or model.* in another --out, or a GPU\n")
+        sys.stderr.write(f"rpwd: error: {oom}\n")
         return 2
     return 0
 

@@ -544,6 +544,20 @@ def test_out_of_memory_is_one_line(exc, needle, tmp_path, monkeypatch, capsys):
         rpwd.main(["--stage", "teacher", "--out", str(tmp_path)])
 
 
+def test_a_replay_too_big_for_memory_is_one_line_in_the_cli_and_in_a_matrix_cell(tmp_path):
+    """A real MemoryError (numpy cannot allocate a 10 PiB replay): one line from the CLI, and from a matrix cell
+    in its own process (--jobs 2), whose log.txt holds that line instead of a traceback."""
+    huge = ["--preset", "smoke", "--set", "train.replay_capacity=1000000000000"]
+    r = cli("--stage", "teacher", "--out", str(tmp_path / "cli"), *huge)
+    assert r.returncode == 2 and r.stderr.startswith("rpwd: error: out of memory (Unable to allocate"), r.stderr[-2000:]
+    assert len(r.stderr.strip().splitlines()) == 1
+    r = cli("--stage", "matrix", "--tasks", "lane", "--seeds", "0", "--methods", "sparse", "--jobs", "2",
+            "--out", str(tmp_path / "m"), "--results", str(tmp_path / "rep"), *huge)
+    log = (tmp_path / "m" / "lane" / "dense" / "seed0" / "log.txt").read_text()
+    assert r.returncode == 2 and "matrix cell lane/dense/0 failed (rpwd: error: out of memory (" in r.stderr, r.stderr
+    assert "Traceback" not in log and log.strip().splitlines()[-1].startswith("rpwd: error: out of memory ("), log
+
+
 def test_unreadable_files_and_paths_are_one_line(smoke_teacher, tmp_path, capsys):
     """A report over an eval.json cut short, a metrics row edited into bad JSON, an --out that is a file: exit 2
     and one line naming the file, not a traceback."""
