@@ -2769,12 +2769,13 @@ def train(cfg: Config, argv: list[str] | None = None) -> Path:
     torch.set_num_threads(tr.threads)
     torch.manual_seed(cfg.seed)
     label = f"{cfg.method} {cfg.task} seed{cfg.seed}"
-    cfg_yaml = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
+    cfg_dict = dataclasses.asdict(cfg)
+    cfg_yaml = yaml.safe_dump(cfg_dict, sort_keys=False)
     # mapped, not read: a finished run (a matrix rerun skips every one) needs only the state, not the 100 MB of
     # replay and weights, and is told so before a teacher, an agent or envs are built for it
     ck = load_checkpoint(ckpt_path, mmap=True) if ckpt_path.exists() else None
     if ck is not None:
-        old_cfg, new_cfg = flatten(yaml.safe_load(ck["config"])), flatten(dataclasses.asdict(cfg))
+        old_cfg, new_cfg = flatten(yaml.safe_load(ck["config"])), flatten(cfg_dict)
         diff = config_diff(old_cfg, new_cfg, RESUME_FREE_KEYS | OTHER_TASK_KEYS[cfg.task] | unread_method_keys(mc))
         if diff:
             raise RpwdError(f"{rd} holds a run with another config ({', '.join(diff[:5])}); "
