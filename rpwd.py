@@ -3706,8 +3706,8 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                     code = (f"import signal, sys, rpwd\nsignal.signal(signal.SIGTERM, signal.default_int_handler)\n"
                             f"try:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
                             "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')\n"
-                            "except (MemoryError, RuntimeError) as e:\n    if not rpwd.out_of_memory(e):\n        raise\n"
-                            "    sys.exit(f'rpwd: error: {rpwd.out_of_memory(e)}')\n"
+                            "except (MemoryError, RuntimeError) as e:\n    oom = rpwd.out_of_memory(e)\n    if not oom:\n        raise\n"
+                            "    sys.exit(f'rpwd: error: {oom}')\n"
                             "except KeyboardInterrupt:\n    sys.exit('rpwd: interrupted; the last checkpoint is kept')")
                     before = files(cell)
                     with open(log, "a") as f:
