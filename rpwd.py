@@ -3691,7 +3691,7 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                 try:
                     matrix_job(preset, *cell, out=out, overrides=overrides)
                 except BaseException as e:  # stopped (Ctrl-C, SIGTERM) or failed: logged as the CLI would exit
-                    record(cell, t0, 130 if isinstance(e, KeyboardInterrupt) else 1, before)
+                    record(cell, t0, exit_status(e)[0], before)
                     raise
                 record(cell, t0, 0, before)
         else:  # up to `jobs` cells at once, each its own process
@@ -3702,13 +3702,10 @@ def matrix(preset: str = "cpu", seeds=(0, 1, 2), tasks=TASKS, out: str = "runs",
                     log = run_path(out, *cell) / "log.txt"
                     log.parent.mkdir(parents=True, exist_ok=True)
                     # SIGTERM, not SIGINT, stops a cell: a matrix started in the background (`&`, nohup) hands its
-                    # children an ignored SIGINT. Errors exit with one line, as the CLI's do.
+                    # children an ignored SIGINT. Errors exit with one line and the code the CLI's do.
                     code = (f"import signal, sys, rpwd\nsignal.signal(signal.SIGTERM, signal.default_int_handler)\n"
-                            f"try:\n    rpwd.matrix_job({preset!r}, *{cell!r}, out={out!r}, overrides={sets!r})\n"
-                            "except rpwd.RpwdError as e:\n    sys.exit(f'rpwd: error: {e}')\n"
-                            "except (MemoryError, RuntimeError) as e:\n    oom = rpwd.out_of_memory(e)\n    if not oom:\n        raise\n"
-                            "    sys.exit(f'rpwd: error: {oom}')\n"
-                            "except KeyboardInterrupt:\n    sys.exit('rpwd: interrupted; the last checkpoint is kept')")
+                            f"sys.exit(rpwd.one_line_errors(rpwd.matrix_job, {preset!r}, *{cell!r}, out={out!r}, "
+                            f"overrides={sets!r}))")
                     before = files(cell)
                     with open(log, "a") as f:
                         proc = subprocess.Popen([sys.executable, "-c", code], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
@@ -4161,7 +4158,7 @@ def config_from_args(args, method: str) -> Config:
 
 def out_of_memory(e: BaseException) -> str:
     """The one-line error for numpy's MemoryError, torch's CPU allocator ("can't allocate memory", a RuntimeError)
-    or CUDA's OOM; "" for any other error. main() and a matrix cell's process both print it."""
+    or CUDA's OOM; "" for any other error. exit_status makes it the line a command ends with."""
     if not (isinstance(e, (MemoryError, torch.OutOfMemoryError))
             or (isinstance(e, RuntimeError) and "can't allocate memory" in str(e))):
         return ""
@@ -4172,132 +4169,148 @@ def out_of_memory(e: BaseException) -> str:
             f"model.* in another --out, or a GPU")
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    if args.stage != "explore" and args.task is None:
-        args.task = "lane"
-    argv_list = list(argv) if argv is not None else sys.argv[1:]
+def exit_status(e: BaseException) -> tuple:
+    """(exit code, the one line a command ends with) for an error that stops it: 130 when stopped (Ctrl-C,
+    SIGTERM), 2 for bad input, a file system that said no (--out on a file, a full disk) or out of memory;
+    (1, "") for any other error, a bug whose traceback is wanted."""
+    if isinstance(e, KeyboardInterrupt):
+        return 130, "rpwd: interrupted; the last checkpoint is kept, rerun the same command to resume"
+    if isinstance(e, (RpwdError, OSError)):
+        return 2, f"rpwd: error: {e}"
+    oom = out_of_memory(e)
+    return (2, f"rpwd: error: {oom}") if oom else (1, "")
+
+
+def one_line_errors(fn, *args, **kwargs) -> int:
+    """Runs fn(*args, **kwargs) as a command: its exit code is the int fn returns (0 for anything else), or
+    exit_status's for an error, whose one line goes to stderr instead of a traceback (a bug's error is
+    raised again). main() and each matrix cell's own process run through it, so both end alike."""
     try:
-        if args.stage == "teacher":
-            if args.method not in (None, "dense"):
-                raise RpwdError(f"the teacher stage trains method 'dense'; use --stage student --method {args.method}")
-            train(config_from_args(args, "dense"), argv=["rpwd.py", *argv_list])
-        elif args.stage == "student":
-            method = args.method or "sparse_d"
-            check_choice("student method", method, STUDENT_METHODS)
-            train(config_from_args(args, method), argv=["rpwd.py", *argv_list])
-        elif args.stage == "eval":
-            if not args.run:
-                raise RpwdError("--stage eval needs --run DIR (a run directory holding checkpoint.pt)")
-            video_split = "train" if args.split in (None, "both") else args.split
-            if args.video:  # a route the video cannot drive fails now, not after the evaluation
-                task = config_from_checkpoint(load_checkpoint(agent_file(args.run), mmap=True)).task
-                check_route(args.route, len(make_routes(task, video_split)), task, video_split)
-            res = evaluate(args.run, split=args.split or "both", episodes=args.episodes, seed=args.seed, progress=True)
-            for sp, block in res["splits"].items():
-                agg = block["aggregate"]
-                print(f"{sp} ({agg['episodes']} episodes): " + ", ".join(f"{k} {agg[k]:.3g}" for k in
-                                                                       OVERTAKE_METRICS + ("greedy_success",) if k in agg)
-                      + f"; critic V(s0) {agg['value_t0']:.4g} against discounted return {agg['disc_return']:.4g},"
-                      f" mean V {agg['value_mean']:.4g} against return-to-go {agg['return_to_go_mean']:.4g}"
-                      f"; reward head {agg['reward_pred']:.4g} against {agg['reward_seen']:.4g} a step"
-                      + (f"; on the {agg['terminal_steps']} terminal steps reward head {agg['terminal_reward_pred']:.4g}"
-                         f" against {agg['terminal_reward_seen']:.4g}, continuation {agg['terminal_cont']:.3g} (0 seen)"
-                         if "terminal_steps" in agg else "")
-                      + (f"; on the {agg['crash_steps']} crashes the latent's collision flag {agg['crash_flag_pred']:.3g}"
-                         " (1 seen)" if "crash_steps" in agg else ""))
-            if args.video:
-                print(f"wrote {write_video(args.run, video_split, args.route)}")
-            print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")
-        elif args.stage == "compare":
-            if not args.run or not args.against:
-                raise RpwdError("--stage compare needs --run DIR and --against DIR (e.g. results/runs/lane/sparse/seed0)")
-            res = compare_runs(args.run, args.against, args.rtol)
-            what = f"{res['values']} values of {res['rows'][0]} metrics rows" + (" and eval.json" if res["eval"] else "")
-            largest = (f"; largest relative difference {res['max_rel']:.2g} ({res['max_rel_at']})"
-                       if res["max_rel_at"] else "")
-            if res["same"]:
-                print(f"same: all {what} equal (the wall clock aside)" if not res["max_rel_at"] else
-                      f"same to {args.rtol:g} relative: all {what} (the wall clock aside){largest}")
-            else:
-                print("differ: " + "; ".join(
-                    ([f"config {', '.join(res['config_diff'])}"] if res["config_diff"] else [])
-                    + ([f"{res['rows'][0]} metrics rows against {res['rows'][1]}"] if res["rows"][0] != res["rows"][1] else [])
-                    + ([f"{res['differ']} of {what}, first at {res['first']}"] if res["differ"] else [])) + largest)
-                if res["keys"]:
-                    print(f"  in {len(res['keys'])} key(s): {', '.join(res['keys'][:12])}" + (", ..." if len(res["keys"]) > 12 else ""))
-            print(f"  run:     {res['machines'][0]}\n  against: {res['machines'][1]}")
-            if not res["same"] and res["machines"][0] != res["machines"][1]:
-                print("  (another CPU, precision, thread count or torch: another draw, not a fault)")
-            return 0 if res["same"] else 1
-        elif args.stage == "report":
-            out = args.out or args.results
-            report(args.runs, out)
-            print(markdown_tables(read_json(resolve(out) / "summary.json")))
-            print(void_markdown(evaluated_runs(args.runs)[1]))
-            print(f"wrote {resolve(out)}/summary.json, tables.md and plots")
-        elif args.stage == "matrix":
-            matrix(args.preset, args.seeds, args.tasks, out=args.out or "runs", results=args.results, overrides=args.set,
-                   jobs=args.jobs, methods=args.methods)
-        elif args.stage == "render":
-            cfg = config_from_args(args, "dense")
-            split = args.split if args.split in SPLITS else "train"
-            strip = render_strip(args.task, split, route=args.route, seed=args.seed, **dataclasses.asdict(cfg.env))
-            path = resolve(cfg.out) / "render" / f"{args.task}_{split}.png"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(path), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
-            print(f"wrote {path}")
-        elif args.stage == "notebook":
-            if args.preset != "cpu" or args.set or args.out:  # the notebook chooses its own (RPWD_SMOKE, RPWD_OUT)
-                raise RpwdError("--stage notebook remakes the tutorial's committed outputs at the cpu preset and takes "
-                                "no --preset, --set or --out; RPWD_SMOKE=1 runs it with tiny networks (its first cell)")
-            print(f"wrote the outputs of {run_notebook()}")
-        elif args.stage == "explore":
-            sets = parse_sets(args.set)
-            if set(sets) - {"env"}:
-                raise RpwdError(f"explore takes only env.* settings, got {', '.join(sorted(set(sets) - {'env'}))}")
-            build_dataclass(EnvConfig, sets.get("env", {}), "env.")  # a bad key is named as --set spelt it
-            counts = {} if args.episodes is None else {"episodes": args.episodes}  # else explore()'s own default
-            res = explore((args.task,) if args.task else TASKS, seed=args.seed, **counts, **sets.get("env", {}))
-            res = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(), **res}
-            path = resolve(args.out or "results") / "explore.json"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            write_text_atomic(path, json.dumps(res, indent=2))  # these overwrite committed files: a kill leaves them whole
-            write_text_atomic(path.parent / "tasks.md", tasks_markdown(res))
-            print(json.dumps(res["tasks"], indent=2))
-            print(f"wrote {path} and {path.parent / 'tasks.md'}")
-        elif args.stage == "bench":
-            cfg = config_from_args(args, "dense")
-            result = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(),
-                      "code": code_version(), "precision": precision_info(cfg.train.bf16, cfg.device),
-                      "env": bench_env(size=cfg.env.bev_size), "collect": bench_collect(args.preset),
-                      "agent": bench_agent(args.preset), "matmul": bench_matmul()}
-            path = resolve(args.out or "results") / "bench" / "bench.json"  # a measurement, like explore's
-            path.parent.mkdir(parents=True, exist_ok=True)
-            write_text_atomic(path, json.dumps(result, indent=2))
-            md = bench_markdown(result)
-            write_text_atomic(path.parent / "bench.md", md)
-            print(md)
-            print(f"wrote {path} and {path.parent / 'bench.md'}")
+        rc = fn(*args, **kwargs)
         sys.stdout.flush()  # a closed pipe shows here, inside the handler below, not at the interpreter's exit
     except BrokenPipeError:  # `--stage compare | head`: the reader has what it wanted and left
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the final flush does not raise again
         return 141  # 128 + SIGPIPE, what a shell reports for a command whose pipe closed
-    except (RpwdError, OSError) as e:  # bad input, or a file system that said no (--out on a file, a full disk)
-        Progress.end_line()
-        sys.stderr.write(f"rpwd: error: {e}\n")
-        return 2
-    except KeyboardInterrupt:
-        Progress.end_line()
-        sys.stderr.write("rpwd: interrupted; the last checkpoint is kept, rerun the same command to resume\n")
-        return 130
-    except (MemoryError, RuntimeError) as e:
-        oom = out_of_memory(e)
-        if not oom:  # any other RuntimeError is a bug, whose traceback is wanted
+    except (Exception, KeyboardInterrupt) as e:
+        code, line = exit_status(e)
+        if not line:
             raise
-        Progress.end_line()
-        sys.stderr.write(f"rpwd: error: {oom}\n")
-        return 2
+        Progress.end_line()  # (a progress bar left mid-line would swallow the start of the error)
+        sys.stderr.write(line + "\n")
+        return code
+    return rc if isinstance(rc, int) else 0
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.stage != "explore" and args.task is None:
+        args.task = "lane"
+    return one_line_errors(run_stage, args, list(argv) if argv is not None else sys.argv[1:])
+
+
+def run_stage(args, argv_list: list) -> int:
+    """The stage main() was asked for, with its parsed arguments; returns the exit code."""
+    if args.stage == "teacher":
+        if args.method not in (None, "dense"):
+            raise RpwdError(f"the teacher stage trains method 'dense'; use --stage student --method {args.method}")
+        train(config_from_args(args, "dense"), argv=["rpwd.py", *argv_list])
+    elif args.stage == "student":
+        method = args.method or "sparse_d"
+        check_choice("student method", method, STUDENT_METHODS)
+        train(config_from_args(args, method), argv=["rpwd.py", *argv_list])
+    elif args.stage == "eval":
+        if not args.run:
+            raise RpwdError("--stage eval needs --run DIR (a run directory holding checkpoint.pt)")
+        video_split = "train" if args.split in (None, "both") else args.split
+        if args.video:  # a route the video cannot drive fails now, not after the evaluation
+            task = config_from_checkpoint(load_checkpoint(agent_file(args.run), mmap=True)).task
+            check_route(args.route, len(make_routes(task, video_split)), task, video_split)
+        res = evaluate(args.run, split=args.split or "both", episodes=args.episodes, seed=args.seed, progress=True)
+        for sp, block in res["splits"].items():
+            agg = block["aggregate"]
+            print(f"{sp} ({agg['episodes']} episodes): " + ", ".join(f"{k} {agg[k]:.3g}" for k in
+                                                                   OVERTAKE_METRICS + ("greedy_success",) if k in agg)
+                  + f"; critic V(s0) {agg['value_t0']:.4g} against discounted return {agg['disc_return']:.4g},"
+                  f" mean V {agg['value_mean']:.4g} against return-to-go {agg['return_to_go_mean']:.4g}"
+                  f"; reward head {agg['reward_pred']:.4g} against {agg['reward_seen']:.4g} a step"
+                  + (f"; on the {agg['terminal_steps']} terminal steps reward head {agg['terminal_reward_pred']:.4g}"
+                     f" against {agg['terminal_reward_seen']:.4g}, continuation {agg['terminal_cont']:.3g} (0 seen)"
+                     if "terminal_steps" in agg else "")
+                  + (f"; on the {agg['crash_steps']} crashes the latent's collision flag {agg['crash_flag_pred']:.3g}"
+                     " (1 seen)" if "crash_steps" in agg else ""))
+        if args.video:
+            print(f"wrote {write_video(args.run, video_split, args.route)}")
+        print(f"wrote {resolve(args.run) / 'eval.json'} and {plot_run(args.run)}")
+    elif args.stage == "compare":
+        if not args.run or not args.against:
+            raise RpwdError("--stage compare needs --run DIR and --against DIR (e.g. results/runs/lane/sparse/seed0)")
+        res = compare_runs(args.run, args.against, args.rtol)
+        what = f"{res['values']} values of {res['rows'][0]} metrics rows" + (" and eval.json" if res["eval"] else "")
+        largest = (f"; largest relative difference {res['max_rel']:.2g} ({res['max_rel_at']})"
+                   if res["max_rel_at"] else "")
+        if res["same"]:
+            print(f"same: all {what} equal (the wall clock aside)" if not res["max_rel_at"] else
+                  f"same to {args.rtol:g} relative: all {what} (the wall clock aside){largest}")
+        else:
+            print("differ: " + "; ".join(
+                ([f"config {', '.join(res['config_diff'])}"] if res["config_diff"] else [])
+                + ([f"{res['rows'][0]} metrics rows against {res['rows'][1]}"] if res["rows"][0] != res["rows"][1] else [])
+                + ([f"{res['differ']} of {what}, first at {res['first']}"] if res["differ"] else [])) + largest)
+            if res["keys"]:
+                print(f"  in {len(res['keys'])} key(s): {', '.join(res['keys'][:12])}" + (", ..." if len(res["keys"]) > 12 else ""))
+        print(f"  run:     {res['machines'][0]}\n  against: {res['machines'][1]}")
+        if not res["same"] and res["machines"][0] != res["machines"][1]:
+            print("  (another CPU, precision, thread count or torch: another draw, not a fault)")
+        return 0 if res["same"] else 1
+    elif args.stage == "report":
+        out = args.out or args.results
+        report(args.runs, out)
+        print(markdown_tables(read_json(resolve(out) / "summary.json")))
+        print(void_markdown(evaluated_runs(args.runs)[1]))
+        print(f"wrote {resolve(out)}/summary.json, tables.md and plots")
+    elif args.stage == "matrix":
+        matrix(args.preset, args.seeds, args.tasks, out=args.out or "runs", results=args.results, overrides=args.set,
+               jobs=args.jobs, methods=args.methods)
+    elif args.stage == "render":
+        cfg = config_from_args(args, "dense")
+        split = args.split if args.split in SPLITS else "train"
+        strip = render_strip(args.task, split, route=args.route, seed=args.seed, **dataclasses.asdict(cfg.env))
+        path = resolve(cfg.out) / "render" / f"{args.task}_{split}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(path), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
+        print(f"wrote {path}")
+    elif args.stage == "notebook":
+        if args.preset != "cpu" or args.set or args.out:  # the notebook chooses its own (RPWD_SMOKE, RPWD_OUT)
+            raise RpwdError("--stage notebook remakes the tutorial's committed outputs at the cpu preset and takes "
+                            "no --preset, --set or --out; RPWD_SMOKE=1 runs it with tiny networks (its first cell)")
+        print(f"wrote the outputs of {run_notebook()}")
+    elif args.stage == "explore":
+        sets = parse_sets(args.set)
+        if set(sets) - {"env"}:
+            raise RpwdError(f"explore takes only env.* settings, got {', '.join(sorted(set(sets) - {'env'}))}")
+        build_dataclass(EnvConfig, sets.get("env", {}), "env.")  # a bad key is named as --set spelt it
+        counts = {} if args.episodes is None else {"episodes": args.episodes}  # else explore()'s own default
+        res = explore((args.task,) if args.task else TASKS, seed=args.seed, **counts, **sets.get("env", {}))
+        res = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(), **res}
+        path = resolve(args.out or "results") / "explore.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(path, json.dumps(res, indent=2))  # these overwrite committed files: a kill leaves them whole
+        write_text_atomic(path.parent / "tasks.md", tasks_markdown(res))
+        print(json.dumps(res["tasks"], indent=2))
+        print(f"wrote {path} and {path.parent / 'tasks.md'}")
+    elif args.stage == "bench":
+        cfg = config_from_args(args, "dense")
+        result = {"command": "python rpwd.py " + " ".join(argv_list), "machine": machine_info(),
+                  "code": code_version(), "precision": precision_info(cfg.train.bf16, cfg.device),
+                  "env": bench_env(size=cfg.env.bev_size), "collect": bench_collect(args.preset),
+                  "agent": bench_agent(args.preset), "matmul": bench_matmul()}
+        path = resolve(args.out or "results") / "bench" / "bench.json"  # a measurement, like explore's
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(path, json.dumps(result, indent=2))
+        md = bench_markdown(result)
+        write_text_atomic(path.parent / "bench.md", md)
+        print(md)
+        print(f"wrote {path} and {path.parent / 'bench.md'}")
     return 0
 
 

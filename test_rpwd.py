@@ -544,6 +544,44 @@ def test_out_of_memory_is_one_line(exc, needle, tmp_path, monkeypatch, capsys):
         rpwd.main(["--stage", "teacher", "--out", str(tmp_path)])
 
 
+def test_one_line_errors_gives_each_error_its_exit_code_and_one_line(capsys):
+    """The one handler main() and a matrix cell's process share: bad input, a file system that said no and out of
+    memory exit 2, a stop exits 130 and says how to resume, a bug keeps its traceback, a clean run keeps its code."""
+    def raises(e):
+        def fn():
+            raise e
+        return fn
+    for e, code, line in [
+        (rpwd.RpwdError("unknown task 'x'"), 2, "rpwd: error: unknown task 'x'"),
+        (IsADirectoryError(21, "Is a directory", "run/config.yaml"), 2,
+         "rpwd: error: [Errno 21] Is a directory: 'run/config.yaml'"),
+        (MemoryError("Unable to allocate 4.58 GiB"), 2, "rpwd: error: out of memory (Unable to allocate 4.58 GiB)"),
+        (KeyboardInterrupt(), 130, "rpwd: interrupted; the last checkpoint is kept, rerun the same command to resume"),
+    ]:
+        assert rpwd.exit_status(e)[0] == code
+        assert rpwd.one_line_errors(raises(e)) == code
+        err = capsys.readouterr().err
+        assert err.startswith(line) and err.count("\n") == 1, (e, err)
+    with pytest.raises(RuntimeError, match="shape mismatch"):
+        rpwd.one_line_errors(raises(RuntimeError("shape mismatch")))
+    assert rpwd.exit_status(RuntimeError("shape mismatch")) == (1, "")  # what Python exits with on a traceback
+    assert rpwd.one_line_errors(lambda: 1) == 1 and rpwd.one_line_errors(lambda: Path(".")) == 0
+    assert rpwd.one_line_errors(max, 3, 7) == 7  # arguments are passed on
+
+
+def test_a_matrix_cell_that_the_file_system_refuses_ends_in_one_line(tmp_path):
+    """A cell in its own process (--jobs 2) whose config.yaml cannot be written (a directory stands there): its
+    log.txt ends in the CLI's one line, not a traceback, and the matrix log and error give the CLI's exit code."""
+    (tmp_path / "m" / "lane" / "dense" / "seed0" / "config.yaml").mkdir(parents=True)
+    r = cli("--stage", "matrix", "--preset", "smoke", "--tasks", "lane", "--seeds", "0", "--methods", "sparse",
+            "--jobs", "2", "--out", str(tmp_path / "m"), "--results", str(tmp_path / "rep"))
+    log = (tmp_path / "m" / "lane" / "dense" / "seed0" / "log.txt").read_text()
+    assert r.returncode == 2 and "matrix cell lane/dense/0 failed (rpwd: error: [Errno 21] Is a directory" in r.stderr
+    assert "Traceback" not in log and log.strip().splitlines()[-1].startswith("rpwd: error: [Errno 21] Is a directory")
+    rows = [json.loads(l) for l in (tmp_path / "m" / "matrix_log.jsonl").read_text().splitlines()]
+    assert [(row["method"], row["rc"]) for row in rows] == [("dense", 2)]
+
+
 def test_a_replay_too_big_for_memory_is_one_line_in_the_cli_and_in_a_matrix_cell(tmp_path):
     """A real MemoryError (numpy cannot allocate a 10 PiB replay): one line from the CLI, and from a matrix cell
     in its own process (--jobs 2), whose log.txt holds that line instead of a traceback."""
@@ -1974,9 +2012,10 @@ def test_stopping_the_matrix_stops_its_cells(tmp_path):
     assert [p for p in cells if p in _pids_naming(str(out))] == []  # no orphan keeps training
     rows = [json.loads(l) for l in (out / "matrix_log.jsonl").read_text().splitlines()]
     assert sorted((r["method"], r["seed"]) for r in rows) == [("dense", 0), ("dense", 1)]
-    assert all(r["rc"] != 0 for r in rows)  # recorded as stopped, not done
-    for log in logs:
-        assert "Traceback" not in log.read_text() and "rpwd: interrupted" in log.read_text()
+    assert all(r["rc"] == 130 for r in rows)  # recorded as stopped, not done, with the CLI's code
+    for log in logs:  # each cell says what the CLI says, and the matrix command resumes it
+        assert "Traceback" not in log.read_text()
+        assert "rpwd: interrupted; the last checkpoint is kept, rerun the same command to resume" in log.read_text()
 
 
 @pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads /proc")
@@ -2574,4 +2613,4 @@ def test_matrix_job_failure_is_one_line_and_stops_the_matrix(tmp_path, monkeypat
                     jobs=2)
     assert "Traceback" not in (rd / "log.txt").read_text()
     log = [json.loads(l) for l in (tmp_path / "runs" / "matrix_log.jsonl").read_text().splitlines()]
-    assert [(r["method"], r["rc"]) for r in log] == [("dense", 1)]  # its student never started
+    assert [(r["method"], r["rc"]) for r in log] == [("dense", 2)]  # the CLI's code; its student never started
